@@ -1,0 +1,182 @@
+"""One way to create, provenance-stamp and atomically save an nrusd output layer.
+
+Every layer nrusd writes carries ``upAxis``, ``metersPerUnit``,
+``timeCodesPerSecond`` (= the capture rate), start/end time codes, a
+``defaultPrim`` with a ``kind``, and provenance in ``customLayerData['nrusd']``.
+Frame ``i`` of a capture is time code ``i``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import shlex
+import sys
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from pxr import Kind, Sdf, Usd, UsdGeom
+
+import nrusd
+from nrusd.errors import LayerContentError, ParameterError
+
+USD_SUFFIXES = (".usda", ".usdc", ".usd")
+
+
+@dataclass(frozen=True)
+class LayerProvenance:
+    """Who wrote a layer, from what, with which parameters.
+
+    ``parameters`` maps a name to a frozen parameter dataclass or a plain value.
+    ``inputs`` are file paths; each is recorded with its sha256.
+    """
+
+    tool: str
+    parameters: dict = field(default_factory=dict)
+    inputs: tuple[str, ...] = ()
+    command_line: tuple[str, ...] = field(default_factory=lambda: tuple(sys.argv))
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """Hex sha256 of a file's bytes, read in 1 MiB blocks."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _usd_value(value):
+    """A value customLayerData can hold: scalars stay, everything else becomes JSON text."""
+    if isinstance(value, (bool, int, float, str)):
+        return value
+    return json.dumps(value, default=str, sort_keys=True)
+
+
+def _parameter_dict(parameters: dict) -> dict:
+    flat = {}
+    for name, value in parameters.items():
+        if dataclasses.is_dataclass(value) and not isinstance(value, type):
+            flat[name] = {key: _usd_value(item) for key, item in dataclasses.asdict(value).items()}
+        else:
+            flat[name] = _usd_value(value)
+    return flat
+
+
+def provenance_dict(provenance: LayerProvenance) -> dict:
+    """The ``customLayerData['nrusd']`` dictionary for ``provenance``."""
+    inputs = {}
+    for index, path in enumerate(provenance.inputs):
+        inputs[f"input{index}"] = {
+            "identifier": str(Path(path).resolve()),
+            "sha256": file_sha256(path) if Path(path).is_file() else "",
+        }
+    return {
+        "version": nrusd.__version__,
+        "tool": provenance.tool,
+        "commandLine": shlex.join(provenance.command_line),
+        "parameters": _parameter_dict(provenance.parameters),
+        "inputs": inputs,
+    }
+
+
+def check_output_path(path: str | os.PathLike) -> Path:
+    """Validate an output layer path before any work is done."""
+    path = Path(path)
+    if path.suffix not in USD_SUFFIXES:
+        raise ParameterError(f"{path}: output must end in one of {', '.join(USD_SUFFIXES)}")
+    if not path.parent.exists():
+        raise ParameterError(f"{path}: folder {path.parent} does not exist")
+    return path
+
+
+def create_stage(
+    output_path: str | os.PathLike,
+    *,
+    rate: float,
+    start: float,
+    end: float,
+    provenance: LayerProvenance,
+    default_prim: str = "Capture",
+    kind: str = Kind.Tokens.component,
+    root_type: str = "Xform",
+    up_axis: str = UsdGeom.Tokens.y,
+    meters_per_unit: float = 1.0,
+    sublayers: tuple[str, ...] = (),
+) -> Usd.Stage:
+    """An in-memory stage with all nrusd layer metadata set; save it with :func:`save_stage`.
+
+    ``sublayers`` are input layer paths; they are authored relative to
+    ``output_path`` so the written chain composes wherever it is moved.
+    """
+    output_path = check_output_path(output_path)
+    stage = Usd.Stage.CreateInMemory(output_path.name)
+    UsdGeom.SetStageUpAxis(stage, up_axis)
+    UsdGeom.SetStageMetersPerUnit(stage, meters_per_unit)
+    stage.SetTimeCodesPerSecond(rate)
+    stage.SetFramesPerSecond(rate)
+    stage.SetStartTimeCode(start)
+    stage.SetEndTimeCode(end)
+    root = stage.DefinePrim(Sdf.Path.absoluteRootPath.AppendChild(default_prim), root_type)
+    Usd.ModelAPI(root).SetKind(kind)
+    stage.SetDefaultPrim(root)
+    layer = stage.GetRootLayer()
+    layer.customLayerData = {"nrusd": provenance_dict(provenance)}
+    output_dir = output_path.resolve().parent
+    layer.subLayerPaths = [os.path.relpath(Path(p).resolve(), output_dir) for p in sublayers]
+    return stage
+
+
+def save_stage(stage: Usd.Stage, output_path: str | os.PathLike) -> Path:
+    """Export the stage's root layer to ``output_path`` atomically (temp file + rename).
+
+    On any failure no file is left behind and an existing file is untouched.
+    """
+    output_path = check_output_path(output_path)
+    handle, temp_name = tempfile.mkstemp(
+        prefix=f".{output_path.stem}.", suffix=output_path.suffix, dir=output_path.parent
+    )
+    os.close(handle)
+    try:
+        if not stage.GetRootLayer().Export(temp_name):
+            raise LayerContentError(f"{output_path}: USD could not write the layer")
+        os.replace(temp_name, output_path)
+    except BaseException:
+        Path(temp_name).unlink(missing_ok=True)
+        raise
+    return output_path
+
+
+def open_stage(path: str | os.PathLike) -> Usd.Stage:
+    """Open an existing layer for reading; a clear error if it is missing or not USD."""
+    path = Path(path)
+    if not path.is_file():
+        raise LayerContentError(f"{path}: no such file")
+    if path.stat().st_size == 0:
+        raise LayerContentError(f"{path}: file is empty")
+    try:
+        stage = Usd.Stage.Open(str(path), Usd.Stage.LoadAll)
+    except Exception as error:  # pxr raises Tf.ErrorException with a multi-line text
+        first_line = str(error).strip().splitlines()[-1] if str(error).strip() else "unreadable"
+        raise LayerContentError(f"{path}: not a readable USD layer ({first_line.strip()})") from None
+    if stage is None:
+        raise LayerContentError(f"{path}: not a readable USD layer")
+    return stage
+
+
+def frame_range(stage: Usd.Stage) -> tuple[int, int]:
+    """(start, end) time codes of a stage as ints, end inclusive."""
+    return int(round(stage.GetStartTimeCode())), int(round(stage.GetEndTimeCode()))
+
+
+def get_prim(stage: Usd.Stage, prim_path: str, type_name: str | None = None) -> Usd.Prim:
+    """The prim at ``prim_path``; a LayerContentError naming file and prim if absent or mistyped."""
+    prim = stage.GetPrimAtPath(prim_path)
+    where = stage.GetRootLayer().identifier
+    if not prim or not prim.IsValid():
+        raise LayerContentError(f"{where}: no prim at {prim_path}")
+    if type_name is not None and prim.GetTypeName() != type_name:
+        raise LayerContentError(f"{where}: {prim_path} is a {prim.GetTypeName() or 'typeless prim'}, expected {type_name}")
+    return prim
