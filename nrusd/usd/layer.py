@@ -108,8 +108,8 @@ def create_stage(
 ) -> Usd.Stage:
     """An in-memory stage with all nrusd layer metadata set; save it with :func:`save_stage`.
 
-    ``sublayers`` are input layer paths; they are authored relative to
-    ``output_path`` so the written chain composes wherever it is moved.
+    ``sublayers`` are input layer paths; the saved layer refers to them
+    relative to itself, so the written chain composes wherever it is moved.
     """
     output_path = check_output_path(output_path)
     stage = Usd.Stage.CreateInMemory(output_path.name)
@@ -124,9 +124,20 @@ def create_stage(
     stage.SetDefaultPrim(root)
     layer = stage.GetRootLayer()
     layer.customLayerData = {"nrusd": provenance_dict(provenance)}
-    output_dir = output_path.resolve().parent
-    layer.subLayerPaths = [os.path.relpath(Path(p).resolve(), output_dir) for p in sublayers]
+    # absolute while in memory (an anonymous layer cannot resolve relative paths);
+    # save_stage makes them relative to the written file
+    layer.subLayerPaths = [str(Path(p).resolve()) for p in sublayers]
     return stage
+
+
+def _make_sublayers_relative(layer_path: str, folder: Path) -> None:
+    """Rewrite absolute sublayer paths of a written layer relative to ``folder`` (no composition)."""
+    written = Sdf.Layer.FindOrOpen(layer_path)
+    written.subLayerPaths = [
+        os.path.relpath(p, folder) if os.path.isabs(p) else p for p in list(written.subLayerPaths)
+    ]
+    if not written.Save():
+        raise LayerContentError(f"{layer_path}: USD could not write the layer")
 
 
 def save_stage(stage: Usd.Stage, output_path: str | os.PathLike) -> Path:
@@ -140,8 +151,11 @@ def save_stage(stage: Usd.Stage, output_path: str | os.PathLike) -> Path:
     )
     os.close(handle)
     try:
-        if not stage.GetRootLayer().Export(temp_name):
+        layer = stage.GetRootLayer()
+        if not layer.Export(temp_name):
             raise LayerContentError(f"{output_path}: USD could not write the layer")
+        if layer.subLayerPaths:
+            _make_sublayers_relative(temp_name, output_path.resolve().parent)
         os.replace(temp_name, output_path)
     except BaseException:
         Path(temp_name).unlink(missing_ok=True)
