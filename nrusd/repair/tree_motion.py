@@ -26,7 +26,7 @@ from scipy.ndimage import median_filter
 
 from nrusd.capture.model import LabeledTraces, Provenance
 from nrusd.errors import ParameterError, require
-from nrusd.repair.gaps import Gap, find_gaps
+from nrusd.repair.gaps import find_gaps
 
 
 @dataclass(frozen=True)

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from pxr import Sdf, Usd, UsdGeom, UsdValidation
+from pxr import Usd, UsdGeom, UsdValidation
 
 from nrusd.errors import LayerContentError
 from nrusd.usd.layer import open_stage
@@ -105,12 +105,14 @@ def _count_problems(prim: Usd.Prim, file: str) -> list[Problem]:
         point_based = UsdGeom.PointBased(prim)
         points_attr = point_based.GetPointsAttr()
         vertex_attrs = []
+        element_size = {}  # primvars with elementSize > 1 (e.g. skel:jointIndices) hold that many values per point
         if prim.IsA(UsdGeom.Points):
             vertex_attrs.append(UsdGeom.Points(prim).GetIdsAttr())
         for primvar in UsdGeom.PrimvarsAPI(prim).GetPrimvars():
             if primvar.GetInterpolation() in (UsdGeom.Tokens.vertex, UsdGeom.Tokens.varying) and not primvar.IsIndexed():
                 if not prim.IsA(UsdGeom.Curves) or primvar.GetInterpolation() == UsdGeom.Tokens.vertex:
                     vertex_attrs.append(primvar.GetAttr())
+                    element_size[primvar.GetAttr().GetName()] = primvar.GetElementSize()
         extra = [UsdGeom.Curves(prim).GetCurveVertexCountsAttr()] if prim.IsA(UsdGeom.Curves) else []
         if prim.IsA(UsdGeom.Mesh):
             mesh = UsdGeom.Mesh(prim)
@@ -120,7 +122,8 @@ def _count_problems(prim: Usd.Prim, file: str) -> list[Problem]:
             n_points = _length(points)
             for attr in vertex_attrs:
                 value = _at(attr, time)
-                if value is not None and len(value) != n_points:
+                expected = n_points * element_size.get(attr.GetName(), 1)
+                if value is not None and len(value) != expected:
                     report(time, f"{attr.GetName()} has {len(value)} values for {n_points} points")
             if prim.IsA(UsdGeom.Curves):
                 counts = _at(UsdGeom.Curves(prim).GetCurveVertexCountsAttr(), time)

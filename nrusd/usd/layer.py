@@ -13,7 +13,6 @@ import json
 import os
 import shlex
 import sys
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -21,6 +20,7 @@ from pxr import Kind, Sdf, Usd, UsdGeom
 
 import nrusd
 from nrusd.errors import LayerContentError, ParameterError
+from nrusd.fileio import atomic_output
 
 USD_SUFFIXES = (".usda", ".usdc", ".usd")
 
@@ -146,20 +146,12 @@ def save_stage(stage: Usd.Stage, output_path: str | os.PathLike) -> Path:
     On any failure no file is left behind and an existing file is untouched.
     """
     output_path = check_output_path(output_path)
-    handle, temp_name = tempfile.mkstemp(
-        prefix=f".{output_path.stem}.", suffix=output_path.suffix, dir=output_path.parent
-    )
-    os.close(handle)
-    try:
+    with atomic_output(output_path) as temp_path:
         layer = stage.GetRootLayer()
-        if not layer.Export(temp_name):
+        if not layer.Export(str(temp_path)):
             raise LayerContentError(f"{output_path}: USD could not write the layer")
         if layer.subLayerPaths:
-            _make_sublayers_relative(temp_name, output_path.resolve().parent)
-        os.replace(temp_name, output_path)
-    except BaseException:
-        Path(temp_name).unlink(missing_ok=True)
-        raise
+            _make_sublayers_relative(str(temp_path), output_path.resolve().parent)
     return output_path
 
 

@@ -1,0 +1,1 @@
+"""Delivery: previews (pyvista, OpenImageIO) and, later, asset assembly, usdz and game bakes."""

@@ -1,0 +1,88 @@
+"""Off-screen preview images of grown trees with pyvista (loaded lazily).
+
+Set ``VTK_DEFAULT_OPENGL_WINDOW=vtkEGLRenderWindow`` to render without an
+X server (FACTS.md: 0.45 s for the first frame instead of 1.1 s).
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from nrusd.errors import ParameterError
+from nrusd.tree.leaves import BARK_BROWN, Instances, bake_instances
+from nrusd.tree.model import TreeStructure
+
+
+
+def _pyvista():
+    os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
+    try:
+        import pyvista
+    except ImportError:
+        raise ParameterError("previews need pyvista: pip install 'pyvista>=0.44'") from None
+    return pyvista
+
+
+def _faces(counts: np.ndarray, indices: np.ndarray) -> np.ndarray:
+    """VTK's flat face list: n, i0, ..., i(n-1) per face."""
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(int)
+    flat = np.empty(len(indices) + len(counts), dtype=np.int64)
+    count_at = starts + np.arange(len(counts))
+    is_index = np.ones(len(flat), dtype=bool)
+    is_index[count_at] = False
+    flat[count_at] = counts
+    flat[is_index] = indices
+    return flat
+
+
+def render_tree(
+    tree: TreeStructure,
+    output_path: str | os.PathLike,
+    *,
+    instances: tuple[Instances, ...] = (),
+    tips: np.ndarray | None = None,
+    size: tuple[int, int] = (800, 800),
+    azimuth: float = 30.0,
+    title: str = "",
+) -> Path:
+    """Render branches (tubes sized by radius), instanced leaves and optional tips to a PNG.
+
+    Parameters
+    ----------
+    tree : TreeStructure
+        Radii in metres set the tube thickness (at least 1 mm).
+    instances : tuple of Instances
+        Leaves, flowers, fruits; baked into meshes coloured by prototype.
+    tips : (K, 3) float, optional
+        Recorded tips, drawn as white spheres.
+    """
+    pv = _pyvista()
+    plotter = pv.Plotter(off_screen=True, window_size=list(size))
+    plotter.set_background("lightsteelblue", top="white")
+    edges = tree.edges()
+    radius = np.maximum(tree.radius, 1e-3)
+    # one tube per thickness class: pyvista tubes take a single radius per polydata
+    classes = np.digitize(radius[edges[:, 1]], np.geomspace(radius.min(), radius.max() + 1e-9, 8))
+    for value in np.unique(classes):
+        chosen = edges[classes == value]
+        lines = np.column_stack([np.full(len(chosen), 2), np.arange(2 * len(chosen)).reshape(-1, 2)]).ravel()
+        poly = pv.PolyData(tree.nodes[chosen.ravel()], lines=lines)
+        tube_radius = float(np.median(radius[chosen[:, 1]]))
+        plotter.add_mesh(poly.tube(radius=tube_radius, n_sides=6), color=BARK_BROWN)
+    for group in instances:
+        for proto, points, counts, indices in bake_instances(group):
+            plotter.add_mesh(pv.PolyData(points, _faces(counts, indices)), color=proto.colour)
+    if tips is not None and len(tips):
+        plotter.add_points(np.asarray(tips), color="white", point_size=8, render_points_as_spheres=True)
+    if title:
+        plotter.add_text(title, font_size=12)
+    plotter.view_xy()
+    plotter.camera.azimuth = azimuth
+    plotter.camera.elevation = 10.0
+    plotter.reset_camera()
+    output_path = Path(output_path)
+    plotter.screenshot(str(output_path))
+    plotter.close()
+    return output_path
