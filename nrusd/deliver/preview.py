@@ -86,3 +86,69 @@ def render_tree(
     plotter.screenshot(str(output_path))
     plotter.close()
     return output_path
+
+
+def _polyline_cells(counts: np.ndarray) -> np.ndarray:
+    """VTK's flat line list for consecutive polylines of ``counts`` vertices."""
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    return np.concatenate([np.concatenate([[n], np.arange(s, s + n)]) for s, n in zip(starts, counts)])
+
+
+def render_geometry(geometry, *, size: tuple[int, int] = (800, 600), title: str = "",
+                    azimuth: float = 30.0, elevation: float = 15.0) -> np.ndarray:
+    """Render a :class:`nrusd.usd.geometry.StageGeometry` off screen; (H, W, 3) uint8 image.
+
+    Points are spheres sized by their widths, curves tubes, meshes shaded
+    with their display colour; the camera frames the whole geometry.
+    """
+    pv = _pyvista()
+    lo, hi = geometry.bounds()
+    plotter = pv.Plotter(off_screen=True, window_size=list(size))
+    plotter.set_background("lightsteelblue", top="white")
+    for points, widths in geometry.points:
+        plotter.add_points(points, color="orangered", point_size=max(4.0, 6.0), render_points_as_spheres=True)
+    for vertices, counts, width in geometry.polylines:
+        poly = pv.PolyData(vertices, lines=_polyline_cells(counts))
+        plotter.add_mesh(poly.tube(radius=max(width / 2, 1e-3 * float(np.max(hi - lo))), n_sides=8), color=BARK_BROWN)
+    for points, counts, indices, colour in geometry.meshes:
+        plotter.add_mesh(pv.PolyData(points, _faces(counts, indices)), color=tuple(colour), smooth_shading=True)
+    if title:
+        plotter.add_text(title, font_size=10)
+    plotter.view_xy()
+    plotter.camera.azimuth = azimuth
+    plotter.camera.elevation = elevation
+    plotter.reset_camera()
+    image = plotter.screenshot(return_img=True)
+    plotter.close()
+    return np.asarray(image[..., :3], dtype=np.uint8)
+
+
+def write_image(image: np.ndarray, output_path: str | os.PathLike) -> Path:
+    """Write an (H, W, 3) uint8 image with OpenImageIO (format from the suffix: .png, .exr, .jpg, ...), atomically."""
+    from nrusd.fileio import atomic_output
+
+    try:
+        import OpenImageIO as oiio
+    except ImportError:
+        raise ParameterError("writing images needs OpenImageIO: pip install openimageio") from None
+    output_path = Path(output_path)
+    with atomic_output(output_path) as temp_path:
+        out = oiio.ImageOutput.create(str(output_path))
+        if out is None:
+            raise ParameterError(f"{output_path}: OpenImageIO cannot write this image format")
+        spec = oiio.ImageSpec(image.shape[1], image.shape[0], image.shape[2], oiio.UINT8)
+        out.open(str(temp_path), spec)
+        out.write_image(np.ascontiguousarray(image))
+        out.close()
+    return output_path
+
+
+def contact_sheet(images: list[np.ndarray], columns: int) -> np.ndarray:
+    """Tile equally sized (H, W, 3) images row by row into one image, white where none."""
+    height, width = images[0].shape[:2]
+    rows = -(-len(images) // columns)
+    sheet = np.full((rows * height, columns * width, 3), 255, dtype=np.uint8)
+    for index, image in enumerate(images):
+        r, c = divmod(index, columns)
+        sheet[r * height:(r + 1) * height, c * width:(c + 1) * width] = image
+    return sheet

@@ -1,0 +1,52 @@
+"""nrusd preview: off-screen pictures of composed layers, single frames and contact sheets."""
+import numpy as np
+import pytest
+
+from nrusd.capture import CaptureMeta, LabeledTraces, frames_from_traces
+from nrusd.usd import LayerProvenance, create_stage, define_curves, save_stage, write_markers_layer
+
+
+def read_png(path):
+    import OpenImageIO as oiio
+
+    return np.asarray(oiio.ImageBuf(str(path)).get_pixels(oiio.UINT8))
+
+
+@pytest.fixture
+def markers_layer(tmp_path):
+    t = np.linspace(0, 1, 20)[:, None]
+    positions = np.stack([np.concatenate([np.cos(3 * t + k), 1 + 0 * t, np.sin(3 * t + k)], axis=1) for k in range(5)], axis=1)
+    frames = frames_from_traces(LabeledTraces.from_positions(positions, CaptureMeta(rate=100.0)))
+    return write_markers_layer(tmp_path / "markers.usda", frames, LayerProvenance("test"))
+
+
+def test_single_frame_preview_shows_the_markers(run_cli, markers_layer, tmp_path):
+    code, out, err = run_cli("preview", markers_layer, "-o", tmp_path / "m.png", "--size", "320", "240")
+    assert code == 0, err
+    image = read_png(tmp_path / "m.png")
+    assert image.shape == (240, 320, 3)
+    red = (image[..., 0] > 200) & (image[..., 1] < 120) & (image[..., 2] < 100)
+    assert red.sum() > 20  # the orange-red marker spheres are drawn
+
+
+def test_contact_sheet_tiles_frames(run_cli, markers_layer, tmp_path):
+    code, _, err = run_cli("preview", markers_layer, "-o", tmp_path / "s.png", "--frames", "0", "5", "10",
+                           "--columns", "2", "--size", "200", "150")
+    assert code == 0, err
+    assert read_png(tmp_path / "s.png").shape == (300, 400, 3)
+
+
+def test_curves_render_and_empty_stage_is_an_error(run_cli, tmp_path):
+    stage = create_stage(tmp_path / "c.usda", rate=100.0, start=0, end=0, provenance=LayerProvenance("t"))
+    define_curves(stage, "/Capture/Rope", np.array([[0, 0, 0], [0, 1, 0], [0.2, 2, 0.0]]), [3],
+                  widths=np.full(3, 0.05))
+    save_stage(stage, tmp_path / "c.usda")
+    code, _, err = run_cli("preview", tmp_path / "c.usda", "-o", tmp_path / "c.png", "--size", "160", "120")
+    assert code == 0, err
+    empty = create_stage(tmp_path / "e.usda", rate=100.0, start=0, end=0, provenance=LayerProvenance("t"))
+    save_stage(empty, tmp_path / "e.usda")
+    code, _, err = run_cli("preview", tmp_path / "e.usda", "-o", tmp_path / "e.png")
+    assert code == 2 and "no visible" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "e.png").exists()
+    code, _, err = run_cli("preview", tmp_path / "missing.usd", "-o", tmp_path / "x.png")
+    assert code == 2 and "no such file" in err
