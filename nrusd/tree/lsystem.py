@@ -403,6 +403,16 @@ def _trunk(hemisphere: Hemisphere, n_nodes: int = 12) -> np.ndarray:
     return base + np.linspace(0, 1, n_nodes)[:, None] * (top - base)
 
 
+def _brownian_directions(positions: np.ndarray, centre: np.ndarray,
+                          rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """((K, 3) unit drift towards ``centre``, (K, 3) random unit moves) of K walking particles."""
+    inward = centre - positions
+    inward /= np.maximum(np.linalg.norm(inward, axis=1, keepdims=True), 1e-12)
+    jitter = rng.normal(size=positions.shape)
+    jitter /= np.linalg.norm(jitter, axis=1, keepdims=True)
+    return inward, jitter
+
+
 def _walk_to_growth_points(starts: np.ndarray, targets: cKDTree, hemisphere: Hemisphere,
                            params: LSystemParams, rng: np.random.Generator) -> tuple[np.ndarray, int]:
     """Brownian walk of all particles of a level at once (5.3.5 step 2); (landing node per particle, steps taken).
@@ -420,10 +430,7 @@ def _walk_to_growth_points(starts: np.ndarray, targets: cKDTree, hemisphere: Hem
         if not walking.any():
             break
         moving = position[walking]
-        inward = hemisphere.centre - moving
-        inward /= np.maximum(np.linalg.norm(inward, axis=1, keepdims=True), 1e-12)
-        jitter = rng.normal(size=moving.shape)
-        jitter /= np.linalg.norm(jitter, axis=1, keepdims=True)
+        inward, jitter = _brownian_directions(moving, hemisphere.centre, rng)
         moving = moving + params.walk_step * (inward + jitter) / np.sqrt(2)
         position[walking] = moving
         n_steps += int(walking.sum())
@@ -614,10 +621,7 @@ def grow_dla(params: LSystemParams | None = None, hemisphere: Hemisphere | None 
             if not walking.any():
                 break
             moving = position[walking]
-            inward = hemisphere.centre - moving
-            inward /= np.maximum(np.linalg.norm(inward, axis=1, keepdims=True), 1e-12)
-            jitter = rng.normal(size=moving.shape)
-            jitter /= np.linalg.norm(jitter, axis=1, keepdims=True)
+            inward, jitter = _brownian_directions(moving, hemisphere.centre, rng)
             # far from the aggregate a long stride is safe; near it, a twig length
             stride = np.maximum(twig, 0.5 * (distance[~stuck] - twig))[:, None]
             position[walking] = moving + stride * (0.5 * inward + jitter)

@@ -15,7 +15,6 @@ truth.usd, so opening curves.usd composes all three.
 from __future__ import annotations
 
 import functools
-import importlib
 import os
 from pathlib import Path
 
@@ -66,7 +65,7 @@ def write_scene(scene: SyntheticScene, out_dir: str | os.PathLike, provenance: L
 
     All or nothing: if one layer fails, the ones already written are removed.
     Writers of other packages (e.g. tree scenes) are registered when this
-    module is imported (:func:`load_scene_writers`).
+    module is imported (tree scenes: :mod:`nrusd.usd.tree_truth`, imported below).
     """
     return write_capture_layers(scene, _check_dir(out_dir), provenance)
 
@@ -143,18 +142,5 @@ def read_rope_curves(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | 
     return points, samples(curves.GetNormalsAttr())
 
 
-# Modules that register writers for other scene types when imported; one not (yet) in the tree is skipped.
-WRITER_MODULES = ("tree_truth",)
-
-
-def load_scene_writers() -> None:
-    """Import the writer modules of :data:`WRITER_MODULES` that exist, so they register themselves."""
-    for module in WRITER_MODULES:
-        try:
-            importlib.import_module(f"nrusd.usd.{module}")
-        except ModuleNotFoundError as error:
-            if error.name != f"nrusd.usd.{module}":
-                raise
-
-
-load_scene_writers()
+# the writers of other scene types register themselves when imported
+from nrusd.usd import tree_truth  # noqa: E402,F401

@@ -10,8 +10,6 @@ deterministic from a seed.
 >>> scene.truth.positions.shape
 (300, 25, 3)
 """
-import importlib
-
 from nrusd.capture.rigs.artifacts import ArtifactParams, motion_blur_weight, observe_markers, occlusion_mask
 from nrusd.capture.rigs.scene import (
     CAPTURE_RATE,
@@ -24,15 +22,8 @@ from nrusd.capture.rigs.scene import (
     scene_streams,
 )
 
-# Modules that register scenes when imported; a module not (yet) in the tree is skipped.
-SCENE_MODULES = ("rope_scenes", "tree_scenes")
-
-for _module in SCENE_MODULES:
-    try:
-        importlib.import_module(f"{__name__}.{_module}")
-    except ModuleNotFoundError as _error:
-        if _error.name != f"{__name__}.{_module}":
-            raise
+# the scene modules register their scenes when imported
+from nrusd.capture.rigs import rope_scenes, tree_scenes  # noqa: E402,F401
 
 __all__ = [
     "ArtifactParams",
