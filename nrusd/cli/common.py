@@ -49,26 +49,30 @@ def _scalar_type(annotation) -> type | None:
     return annotation if annotation in (int, float, str, bool) else None
 
 
-def add_parameter_args(parser: argparse.ArgumentParser, params_class: type, title: str | None = None) -> None:
+def add_parameter_args(parser: argparse.ArgumentParser, params_class: type, title: str | None = None,
+                       prefix: str = "") -> None:
     """One ``--field-name`` flag per scalar field of a frozen parameter dataclass.
 
     Flags default to None so that only what the user gives overrides the
     dataclass default or the ``--params`` file; the help shows the default.
+    ``prefix`` (e.g. ``"swap_"``) keeps apart same-named fields of several
+    classes on one command (``--swap-alpha``); pass it to :func:`parameters_from_args` too.
     """
     group = parser.add_argument_group(title or f"{params_class.__name__} parameters")
     hints = typing.get_type_hints(params_class)
     for item in dataclasses.fields(params_class):
         kind = _scalar_type(hints.get(item.name))
+        name = prefix + item.name
         default = item.default if item.default is not dataclasses.MISSING else None
         help_text = item.metadata.get("help", "") + f" (default: {default})"
         if kind is bool:
-            group.add_argument(_flag(item.name), dest=item.name, action=argparse.BooleanOptionalAction,
+            group.add_argument(_flag(name), dest=name, action=argparse.BooleanOptionalAction,
                                default=None, help=help_text)
         elif kind is not None:
-            group.add_argument(_flag(item.name), dest=item.name, type=kind, default=None, metavar=kind.__name__.upper(),
+            group.add_argument(_flag(name), dest=name, type=kind, default=None, metavar=kind.__name__.upper(),
                                help=help_text)
         elif typing.get_origin(hints.get(item.name)) in (tuple, types.GenericAlias) or isinstance(default, tuple):
-            group.add_argument(_flag(item.name), dest=item.name, type=float, nargs="+", default=None,
+            group.add_argument(_flag(name), dest=name, type=float, nargs="+", default=None,
                                metavar="V", help=help_text)
 
 
@@ -93,15 +97,19 @@ def load_params_file(path: Path | None) -> dict:
     return data
 
 
-def parameters_from_args(params_class: type, args: argparse.Namespace, section: str | None = None):
-    """Build ``params_class`` from its defaults, the --params file (``[section]`` or top level), then flags."""
+def parameters_from_args(params_class: type, args: argparse.Namespace, section: str | None = None,
+                         prefix: str = ""):
+    """Build ``params_class`` from its defaults, the --params file (``[section]`` or top level), then flags.
+
+    ``prefix`` is the one given to :func:`add_parameter_args` for these flags.
+    """
     file_values = load_params_file(getattr(args, "params", None))
     if section is not None and isinstance(file_values.get(section), dict):
         file_values = file_values[section]
     names = {item.name for item in dataclasses.fields(params_class)}
     values = {key: value for key, value in file_values.items() if key in names}
     for name in names:
-        given = getattr(args, name, None)
+        given = getattr(args, prefix + name, None)
         if given is not None:
             values[name] = given
     for name, value in values.items():
