@@ -148,3 +148,36 @@ def test_bad_parameters_name_themselves():
     truth, parent, low_wind = swaying_branch(n_frames=200)
     with pytest.raises(ParameterError, match="parent"):
         fill_large_gaps(as_traces(truth), parent[:-1], low_wind)
+
+
+def test_skeleton_cli_repairs_a_gappy_rig_capture(run_cli, tmp_path):
+    from nrusd.capture import traces_from_labeled_frames
+    from nrusd.capture.rigs import make_scene
+    from nrusd.tree.skeleton import merge_duplicate_traces
+    from nrusd.usd import LayerProvenance, check_file, open_stage, read_traces, write_traces_layer
+
+    scene = make_scene("tree-branches", 2, duration=8.0)
+    observed = traces_from_labeled_frames(scene.frames, n_markers=scene.truth.n_markers)
+    observed = observed.replace(names=scene.truth.names)
+    source = write_traces_layer(tmp_path / "observed.usda", observed, LayerProvenance("test"))
+    code, out, err = run_cli("skeleton", source, "-o", tmp_path / "sk.usda", "--repair")
+    assert code == 0, err
+    repaired = read_traces(open_stage(tmp_path / "sk_repaired.usda"), "/Capture/Traces")
+    merged, _ = merge_duplicate_traces(observed, 0.01)
+    assert repaired.present.sum() > merged.present.sum()
+    filled = np.isin(repaired.provenance, [Provenance.NEIGHBOUR, Provenance.LINEAR, Provenance.REGRESSION])
+    truth = scene.truth.positions[:, [scene.truth.names.index(n) for n in repaired.names]]
+    error = np.linalg.norm(repaired.positions[filled] - truth[filled], axis=1)
+    assert filled.sum() > 100 and np.median(error) < 0.01, (filled.sum(), np.median(error))
+    for path in (tmp_path / "sk.usda", tmp_path / "sk_repaired.usda"):
+        assert [p for p in check_file(path) if p.severity == "error"] == []
+
+
+def test_skeleton_cli_rejects_bad_training_frames(run_cli, tmp_path):
+    truth, _, _ = swaying_branch(n_frames=100, n_markers=4)
+    from nrusd.usd import LayerProvenance, write_traces_layer
+
+    source = write_traces_layer(tmp_path / "t.usda", as_traces(truth), LayerProvenance("test"))
+    code, _, err = run_cli("skeleton", source, "-o", tmp_path / "sk.usda", "--repair", "--train-frames", "50", "500")
+    assert code == 2 and "--train-frames" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "sk.usda").exists()

@@ -187,17 +187,17 @@ def fill_small_gaps(traces: LabeledTraces, params: TreeRepairParams = TreeRepair
         u = (np.arange(gap.start, gap.stop) - before) / (after - before)
         if len(ends) == 1:
             u = np.zeros_like(u) if ends[0] == before else np.ones_like(u)
-        weight_of = lambda n: 1.0 / max(float(np.linalg.norm(rest[n] - rest[gap.column])), 1e-6)
         if candidates:
+            weights = 1.0 / np.maximum(np.linalg.norm(rest[candidates] - rest[gap.column], axis=1), 1e-6)
             estimate = np.zeros((gap.length, 3))
-            for n in candidates:
+            for n, weight in zip(candidates, weights, strict=True):
                 offset_before = positions[before, gap.column] - positions[before, n] if before >= 0 else 0
                 offset_after = positions[after, gap.column] - positions[after, n] if after < traces.n_frames else 0
                 if len(ends) == 1:
                     offset_before = offset_after = offset_before if ends[0] == before else offset_after
-                estimate += weight_of(n) * (positions[gap.start:gap.stop, n] + (1 - u[:, None]) * offset_before
-                                            + u[:, None] * offset_after)
-            positions[gap.start:gap.stop, gap.column] = estimate / sum(weight_of(n) for n in candidates)
+                estimate += weight * (positions[gap.start:gap.stop, n] + (1 - u[:, None]) * offset_before
+                                      + u[:, None] * offset_after)
+            positions[gap.start:gap.stop, gap.column] = estimate / weights.sum()
             provenance[gap.start:gap.stop, gap.column] = Provenance.NEIGHBOUR
         elif len(ends) == 2:
             a, b = positions[before, gap.column], positions[after, gap.column]
