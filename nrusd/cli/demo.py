@@ -18,17 +18,39 @@ examples:
 
 
 def demo_steps(out: Path) -> list[tuple[str, list[str]]]:
-    """(title, nrusd arguments) of every demo step, in order; the last checks all layers."""
+    """(title, nrusd arguments) of every demo step, in order; a last step checks all layers."""
     from nrusd_assets import ASSET_DIR
 
-    steps = [
-        ("ingest the embedded rope capture (C3D, mm, Z up)",
-         ["ingest", str(ASSET_DIR / "dangling_ropes.c3d"), "-o", str(out / "ropes_markers.usd"), "--labeled",
-          "--traces", str(out / "ropes_truth.usd")]),
-        ("synthesize a jump-rope session with an actor, with ground truth",
-         ["synth", "jump-rope", "--seed", "7", "--duration", "3", "-o", str(out / "synth_jump_rope")]),
+    def o(name: str) -> str:
+        return str(out / name)
+
+    return [
+        ("ingest the embedded rope capture (unlabeled C3D, mm, Z up)",
+         ["ingest", str(ASSET_DIR / "dangling_ropes.c3d"), "-o", o("ropes_markers.usd")]),
+        ("reconstruct the five dangling ropes (ch. 3.4)", ["rope", o("ropes_markers.usd"), "-o", o("ropes.usd")]),
+        ("synthesize a dropping rope with ground truth (3.5)",
+         ["synth", "dropping-rope", "--seed", "2", "--duration", "6", "-o", o("synth_drop")]),
+        ("reconstruct it in reverse time (3.5)",
+         ["rope", o("synth_drop/markers.usd"), "-o", o("drop_rope.usd"), "--reverse"]),
+        ("score it against the truth", ["eval", "traces", o("drop_rope.usd"), "--truth", o("synth_drop/truth.usd")]),
+        ("ingest the embedded dense branch-marker capture, labeled (2.3)",
+         ["ingest", str(ASSET_DIR / "tree_branches.c3d"), "-o", o("tree_branches.usd"), "--labeled"]),
+        ("build the MST skeleton with skinned branch tubes (2.4)",
+         ["skeleton", o("tree_branches_traces.usd"), "-o", o("skeleton.usd")]),
+        ("ingest the embedded branch-tip capture (4.3)",
+         ["ingest", str(ASSET_DIR / "tree_tips.c3d"), "-o", o("tree_tips.usd")]),
+        ("grow the crown by particle flow, with shape variants (ch. 4)",
+         ["grow", o("tree_tips.usd"), "-o", o("tree.usd"), "--method", "particle-flow"]),
+        ("grow an L-system tree fitted to the same crown (ch. 5)",
+         ["grow", o("tree_tips.usd"), "-o", o("tree_lsystem.usd"), "--method", "lsystem"]),
+        ("picture the ropes", ["preview", o("ropes.usd"), "-o", o("ropes.png"), "--frames", "100", "250", "400", "550"]),
+        ("picture the skeleton", ["preview", o("skeleton.usd"), "-o", o("skeleton.png")]),
+        ("picture the trees", ["preview", o("tree.usd"), "-o", o("tree.png")]),
+        ("picture the L-system tree", ["preview", o("tree_lsystem.usd"), "-o", o("tree_lsystem.png")]),
     ]
-    return steps
+
+
+QUIET_COMMANDS = ("ingest", "track", "rope", "grow")  # their progress bars would clutter the log
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -55,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
     for index, (title, argv) in enumerate(steps, start=1):
         print(f"[{index}/{len(steps) + 1}] {title}\n    nrusd {shlex.join(argv)}", flush=True)
         started = time.perf_counter()
-        code = main(argv + ["--quiet"] if argv[0] in ("ingest", "track", "rope") else argv)
+        code = main(argv + ["--quiet"] if argv[0] in QUIET_COMMANDS else argv)
         if code != 0:
             sys.stderr.write(f"nrusd demo: step {index} ({title}) failed with exit code {code}\n")
             return code

@@ -1,0 +1,111 @@
+"""nrusd track: label a raw markers layer into traces (dissertation 3.4.1; 3.4.5 with an actor)."""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+HELP = "label raw markers into traces (stationary-prefix clustering + forward differencing)"
+DESCRIPTION = """Label the unlabeled markers of /Capture/Markers into traces (dissertation 3.4.1):
+the stationary prefix (about one second, --stationary-seconds) fixes the number
+and rest positions of the markers; every later frame is labeled by
+forward-differencing prediction (--order 1..3) and nearest assignment within
+--search-radius, the closest trace keeping a shared location. The rope
+structure is then inferred from the prefix and a second pass is steered by it
+(gaps bridged by the rope neighbours, eq. 3.10; no match that stretches a rope,
+eq. 3.4). Locations no trace takes go to /Capture/Unused. The traces get static
+nrusd:trace:rope and nrusd:trace:orderAlongRope arrays.
+
+With an actor in the scene (3.4.5), select the rope markers at the prefix by
+trace id (as a plain run numbers them) or by a box; rope traces then continue
+through noise with temporary markers, and the actor's markers are traces with
+rope index -1. The output layer sublayers the input.
+
+examples:
+  nrusd track ropes_markers.usd -o ropes_traces.usd
+  nrusd track drop_markers.usd -o drop_traces.usd --reverse
+  nrusd track jump_markers.usd -o jump_traces.usd --rope-region 1.2 0.4 -0.2 1.4 1.6 0.2
+  nrusd track ropes_markers.usd -o t.usd --order 3 --search-radius 0.06 --params track.toml
+"""
+
+
+def add_rope_selection_args(parser: argparse.ArgumentParser) -> None:
+    """``--rope-ids`` / ``--rope-region``: the rope markers of an actor scene (3.4.5, Fig. 3.6)."""
+    group = parser.add_argument_group("rope / actor separation (3.4.5)")
+    group.add_argument("--rope-ids", type=int, nargs="+", metavar="ID",
+                       help="prefix trace ids of the rope markers (ids of a plain 'nrusd track' run)")
+    group.add_argument("--rope-region", type=float, nargs=6, metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
+                       help="box in metres around the rope markers at the stationary prefix")
+
+
+def rope_selection_from_args(args: argparse.Namespace):
+    """A RopeSelection, or None when neither --rope-ids nor --rope-region is given."""
+    from nrusd.track import RopeSelection
+
+    if not args.rope_ids and args.rope_region is None:
+        return None
+    return RopeSelection(ids=tuple(args.rope_ids or ()), region=tuple(args.rope_region) if args.rope_region else None)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from nrusd.cli.common import add_output_arg, add_parameter_args, add_params_file_arg, add_progress_arg
+    from nrusd.track import TrackParams
+
+    parser.add_argument("input", type=Path, help="raw markers layer (/Capture/Markers)")
+    add_output_arg(parser, "traces layer")
+    parser.add_argument("--reverse", action="store_true",
+                        help="process in reverse time; the stationary part is the end of the session (3.5)")
+    add_rope_selection_args(parser)
+    add_parameter_args(parser, TrackParams, "tracking parameters (3.4.1)")
+    add_params_file_arg(parser)
+    add_progress_arg(parser)
+
+
+def read_input_markers(path: Path):
+    """The raw markers of ``path`` (/Capture/Markers) as UnlabeledFrames."""
+    from nrusd.usd import MARKERS_PATH, open_stage, read_markers
+
+    return read_markers(open_stage(path), MARKERS_PATH)
+
+
+def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from nrusd.capture.model import Provenance
+    from nrusd.cli.common import parameters_from_args, progress_bar
+    from nrusd.track import TrackParams, track_rope_and_actor
+    from nrusd.track.pipeline import label_ropes
+    from nrusd.usd import LayerProvenance, check_output_path, write_traces_layer
+
+    check_output_path(args.output)
+    params = parameters_from_args(TrackParams, args, section="track")
+    selection = rope_selection_from_args(args)
+    frames = read_input_markers(args.input)
+    n_passes = 2 if selection is None else 1  # label_ropes tracks twice
+    with progress_bar(args, n_passes * frames.n_frames, "track") as bar:
+        if selection is None:
+            result, structure = label_ropes(frames, params, reverse=args.reverse, progress=bar.update)
+            traces, unused = result.traces, result.unused
+        else:
+            separated = track_rope_and_actor(frames, params, selection, reverse=args.reverse, progress=bar.update)
+            traces, structure = separated.combined_traces()
+            unused = separated.rope.unused
+    rope_of = structure.rope_of_trace(traces.n_markers)
+    order = np.full(traces.n_markers, -1, dtype=np.int64)
+    for rope in structure.ropes:
+        order[rope] = np.arange(len(rope))
+    provenance = LayerProvenance(
+        tool="track",
+        parameters={"track": params, "reverse": bool(args.reverse),
+                    "rope_ids": list(selection.ids) if selection else [],
+                    "rope_region": list(selection.region) if selection and selection.region else []},
+        inputs=(str(args.input),),
+    )
+    write_traces_layer(args.output, traces, provenance, sublayers=(str(args.input),), unused=unused,
+                       per_trace={"rope": rope_of, "orderAlongRope": order})
+    n_measured = int((traces.provenance == Provenance.MEASURED).sum())
+    sys.stderr.write(f"nrusd track: {structure.n_ropes} rope(s) of {[len(r) for r in structure.ropes]} markers"
+                     f"{'' if selection is None else f', {int((rope_of < 0).sum())} actor markers'}\n")
+    print(f"nrusd track: {traces.n_markers} traces, {n_measured} measured samples, "
+          f"{unused.n_points} unused of {frames.n_points} locations -> {args.output}")
+    return 0

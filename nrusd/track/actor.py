@@ -1,0 +1,164 @@
+"""Separating rope markers from actor markers (dissertation 3.4.5).
+
+The user selects the rope markers at the stationary prefix, by trace id or
+by a box around them (Fig. 3.6). Every prefix trace is then tracked as in
+3.4.1, but a rope trace that finds no provisional location is not given a
+gap: it gets a temporary marker (``Provenance.TEMPORARY``) at
+
+    F_j^i = alpha V_j^i + (1 - alpha) N_j^i,                      (eq. 3.10)
+
+where ``V`` is the forward-differencing prediction (eq. 3.1-3.3), ``N`` the
+structure-based estimate of 3.4.3 (eq. 3.5-3.8, from the neighbouring
+markers on the same rope), and ``alpha`` one over the number of consecutive
+temporary markers, so a trace lost for long leans on the rope's shape
+rather than on its own stale velocity. The remaining (actor) traces come
+out as traces of their own.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from nrusd.capture.model import LabeledTraces, UnlabeledFrames
+from nrusd.errors import ParameterError, require
+from nrusd.rope.structure import RopeStructure
+from nrusd.track.clustering import cluster_stationary_prefix
+from nrusd.track.structure import StructuralEstimate, structure_from_rest
+from nrusd.track.tracker import (
+    TrackParams,
+    TrackResult,
+    assemble_result,
+    check_trackable,
+    in_forward_time,
+    reverse_frames,
+    track_from_prefix,
+)
+
+
+@dataclass(frozen=True)
+class RopeSelection:
+    """The user's choice of rope markers at the stationary prefix (Fig. 3.6).
+
+    Parameters
+    ----------
+    ids : tuple of int
+        Prefix trace ids (as ``nrusd track`` numbers them) of rope markers.
+    region : (6,) float or None
+        A box ``(xmin, ymin, zmin, xmax, ymax, zmax)`` in metres; prefix
+        traces whose mean lies inside are rope markers.
+    """
+
+    ids: tuple[int, ...] = ()
+    region: tuple[float, float, float, float, float, float] | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "ids", tuple(int(i) for i in self.ids))
+        require(bool(self.ids) or self.region is not None, ParameterError,
+                "a rope selection needs trace ids or a region")
+        if self.region is not None:
+            region = tuple(float(v) for v in self.region)
+            require(len(region) == 6 and all(np.isfinite(region)), ParameterError,
+                    f"rope region must be six numbers xmin ymin zmin xmax ymax zmax, got {self.region!r}")
+            require(all(region[a] <= region[a + 3] for a in range(3)), ParameterError,
+                    f"rope region: each min must not exceed its max, got {region}")
+            object.__setattr__(self, "region", region)
+
+    def select(self, ids: np.ndarray, means: np.ndarray) -> np.ndarray:
+        """(K,) bool: which prefix traces (``ids (K,)``, ``means (K, 3)``) are rope markers."""
+        chosen = np.isin(ids, self.ids)
+        unknown = sorted(set(self.ids) - set(int(i) for i in ids))
+        require(not unknown, ParameterError, f"rope ids {unknown} are not prefix traces (ids 0..{len(ids) - 1})")
+        if self.region is not None:
+            lo, hi = np.asarray(self.region[:3]), np.asarray(self.region[3:])
+            chosen |= np.all((means >= lo) & (means <= hi), axis=1)
+        require(bool(chosen.any()), ParameterError, "the rope selection holds no marker of the stationary prefix")
+        return chosen
+
+
+@dataclass(frozen=True)
+class SeparatedTracks:
+    """Rope and actor traces of one session (3.4.5).
+
+    ``rope`` and ``actor`` share the same ``unused`` data (locations in
+    neither), so rope samples + actor samples + unused = every input location.
+    ``structure`` indexes ``rope.traces`` columns.
+    """
+
+    rope: TrackResult
+    actor: TrackResult
+    structure: RopeStructure
+
+    def combined_traces(self) -> tuple[LabeledTraces, RopeStructure]:
+        """Rope and actor traces in one array ordered by id, and the rope structure over its columns."""
+        rope, actor = self.rope.traces, self.actor.traces
+        ids = np.concatenate([rope.ids, actor.ids])
+        order = np.argsort(ids, kind="stable")
+        traces = LabeledTraces(
+            positions=np.concatenate([rope.positions, actor.positions], axis=1)[:, order],
+            provenance=np.concatenate([rope.provenance, actor.provenance], axis=1)[:, order],
+            meta=rope.meta, ids=ids[order],
+        )
+        column_of = np.empty(len(ids), dtype=np.int64)
+        column_of[order] = np.arange(len(ids))  # column of the k-th concatenated trace
+        structure = RopeStructure(ropes=tuple(column_of[r] for r in self.structure.ropes),
+                                  rest_lengths=self.structure.rest_lengths)
+        return traces, structure
+
+
+def track_rope_and_actor(
+    frames: UnlabeledFrames,
+    params: TrackParams,
+    selection: RopeSelection,
+    *,
+    direction_weights: tuple[float, float] = (1.0, 1.0),
+    reverse: bool = False,
+    progress: Callable[[int], None] | None = None,
+) -> SeparatedTracks:
+    """Track rope markers through noise with temporary markers and the actor's markers as plain traces (3.4.5).
+
+    Parameters
+    ----------
+    frames : UnlabeledFrames
+        Raw cloud of rope, actor and noise; the prefix is stationary (T pose, rope hanging).
+    params : TrackParams
+    selection : RopeSelection
+        Which prefix traces are rope markers.
+    direction_weights : (float, float)
+        Eq. 3.7 ``alpha``, ``beta`` of the structural estimate ``N``.
+    reverse : bool
+        Process in reverse time (3.5); results are in forward time.
+    progress : callable, optional
+
+    Returns
+    -------
+    SeparatedTracks
+    """
+    check_trackable(frames)
+    work, permutation = reverse_frames(frames) if reverse else (frames, None)
+    n_prefix = params.stationary_frame_count(frames.rate, frames.n_frames)
+    clusters = cluster_stationary_prefix(work, n_prefix, np.asarray(params.gamma), params.min_points_for(n_prefix))
+    ids = np.arange(clusters.n_traces)
+    is_rope = selection.select(ids, clusters.means)
+    structure = structure_from_rest(clusters.means, np.nonzero(is_rope)[0], params)
+    model = StructuralEstimate(structure, clusters.n_traces, *direction_weights, emit_temporary=True)
+    if progress is not None:
+        progress(n_prefix)
+    source, temporary, is_temporary = track_from_prefix(work, params, clusters.source, clusters.means,
+                                                       temporary=model, segments=structure.segments(),
+                                                       progress=progress)
+    rope_columns, actor_columns = np.nonzero(is_rope)[0], np.nonzero(~is_rope)[0]
+    results = []
+    for mine, theirs in ((rope_columns, actor_columns), (actor_columns, rope_columns)):
+        used_elsewhere = np.zeros(work.n_points, dtype=bool)
+        other = source[:, theirs]
+        used_elsewhere[other[other >= 0]] = True
+        result = assemble_result(work, source[:, mine], n_prefix, ids=ids[mine], temporary_positions=temporary[:, mine],
+                                 is_temporary=is_temporary[:, mine], extra_used=used_elsewhere)
+        results.append(in_forward_time(result, permutation, frames) if reverse else result)
+    column_in_rope = np.full(clusters.n_traces, -1, dtype=np.int64)
+    column_in_rope[rope_columns] = np.arange(len(rope_columns))
+    rope_structure = RopeStructure(ropes=tuple(column_in_rope[r] for r in structure.ropes),
+                                   rest_lengths=structure.rest_lengths)
+    return SeparatedTracks(rope=results[0], actor=results[1], structure=rope_structure)

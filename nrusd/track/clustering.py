@@ -1,0 +1,144 @@
+"""First round of clustering on the stationary prefix (dissertation 3.4.1).
+
+During the prefix (the rope hangs still, the actor holds a T pose, for
+about one second) each provisional marker location is appended to the
+trace whose running mean position is nearest, provided it moved no more
+than ``gamma`` along any axis; a location no trace takes starts a new
+trace. Traces with fewer than ``minPoints`` locations are discarded and
+their locations become unused data.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from nrusd.capture.model import UnlabeledFrames
+from nrusd.errors import CaptureContentError, ParameterError, require
+
+
+@dataclass(frozen=True)
+class PrefixClusters:
+    """Result of the first round of clustering.
+
+    Parameters
+    ----------
+    source : (n_prefix, K) int64
+        Index into ``frames.positions`` of trace ``k``'s location in prefix
+        frame ``i``; -1 for a gap.
+    means : (K, 3) float64
+        Mean position of every kept trace over the prefix, metres (m-bar of 3.4.2).
+    unused : (U,) int64
+        Indices of prefix locations in no kept trace (noise, or traces below minPoints).
+    """
+
+    source: np.ndarray
+    means: np.ndarray
+    unused: np.ndarray
+
+    @property
+    def n_traces(self) -> int:
+        return self.means.shape[0]
+
+
+def keep_closest(point_index: np.ndarray, distance: np.ndarray) -> np.ndarray:
+    """Mask of candidate (trace, point) pairs that survive the conflict rule of Fig. 3.3.
+
+    Parameters
+    ----------
+    point_index : (C,) int
+        The location each candidate trace claims.
+    distance : (C,) float
+        Distance from the trace's prediction to that location, metres.
+
+    Returns
+    -------
+    (C,) bool
+        A location claimed by several traces stays with the closest one; the
+        other traces get a gap (ties go to the earlier candidate).
+    """
+    order = np.argsort(distance, kind="stable")
+    _, first = np.unique(point_index[order], return_index=True)
+    keep = np.zeros(len(point_index), dtype=bool)
+    keep[order[first]] = True
+    return keep
+
+
+def cluster_stationary_prefix(
+    frames: UnlabeledFrames, n_prefix: int, gamma: np.ndarray, min_points: int
+) -> PrefixClusters:
+    """Group the prefix frames' locations into stationary traces (3.4.1, first round).
+
+    Parameters
+    ----------
+    frames : UnlabeledFrames
+        The capture; only frames ``0 .. n_prefix - 1`` are read.
+    n_prefix : int
+        Number of stationary prefix frames.
+    gamma : (3,) float
+        Maximum allowed movement along x, y and z from a trace's running mean, metres.
+    min_points : int
+        A trace needs at least this many locations to be kept (minPoints).
+
+    Returns
+    -------
+    PrefixClusters
+    """
+    gamma = np.asarray(gamma, dtype=np.float64)
+    require(gamma.shape == (3,) and bool(np.all(gamma > 0)), ParameterError, "gamma must be three positive lengths")
+    require(1 <= n_prefix <= frames.n_frames, ParameterError,
+            f"the stationary prefix must span 1..{frames.n_frames} frames, got {n_prefix}")
+    require(min_points >= 1, ParameterError, f"min_points must be at least 1, got {min_points}")
+    reach = float(np.linalg.norm(gamma))
+    capacity = 64
+    sums = np.zeros((capacity, 3))
+    counts = np.zeros(capacity, dtype=np.int64)
+    n_traces = 0
+    rows, cols, points = [], [], []
+    offsets = frames.frame_offsets
+    for i in range(n_prefix):
+        lo, hi = offsets[i], offsets[i + 1]
+        locations = frames.positions[lo:hi]
+        taken = np.zeros(hi - lo, dtype=bool)
+        if n_traces and hi > lo:
+            means = sums[:n_traces] / counts[:n_traces, None]
+            distance, nearest = cKDTree(locations).query(means, distance_upper_bound=reach)
+            trace_index = np.nonzero(nearest < hi - lo)[0]
+            point_index = nearest[trace_index]
+            within = np.all(np.abs(locations[point_index] - means[trace_index]) <= gamma, axis=1)
+            trace_index, point_index = trace_index[within], point_index[within]
+            keep = keep_closest(point_index, distance[trace_index])
+            trace_index, point_index = trace_index[keep], point_index[keep]
+            sums[trace_index] += locations[point_index]
+            counts[trace_index] += 1
+            taken[point_index] = True
+            rows.append(np.full(len(trace_index), i))
+            cols.append(trace_index)
+            points.append(lo + point_index)
+        fresh = np.nonzero(~taken)[0]
+        if len(fresh):
+            while n_traces + len(fresh) > capacity:
+                capacity *= 2
+                sums = np.concatenate([sums, np.zeros_like(sums)])
+                counts = np.concatenate([counts, np.zeros_like(counts)])
+            new = np.arange(n_traces, n_traces + len(fresh))
+            sums[new] = locations[fresh]
+            counts[new] = 1
+            rows.append(np.full(len(fresh), i))
+            cols.append(new)
+            points.append(lo + fresh)
+            n_traces += len(fresh)
+    require(n_traces > 0, CaptureContentError, f"the stationary prefix ({n_prefix} frames) holds no marker locations")
+    rows, cols, points = (np.concatenate(a).astype(np.int64) for a in (rows, cols, points))
+    kept = np.nonzero(counts[:n_traces] >= min_points)[0]
+    require(len(kept) > 0, CaptureContentError,
+            f"no trace in the stationary prefix has min_points={min_points} locations; "
+            "is the prefix really stationary (gamma) and long enough?")
+    column_of = np.full(n_traces, -1, dtype=np.int64)
+    column_of[kept] = np.arange(len(kept))
+    source = np.full((n_prefix, len(kept)), -1, dtype=np.int64)
+    in_kept = column_of[cols] >= 0
+    source[rows[in_kept], column_of[cols[in_kept]]] = points[in_kept]
+    means = sums[kept] / counts[kept, None]
+    return PrefixClusters(source=source, means=means, unused=np.sort(points[~in_kept]))

@@ -1,0 +1,295 @@
+"""The whole rope chain (dissertation 3.4, Fig. 3.2): track, repair, iterate until the ropes converge.
+
+One pass labels the cloud (3.4.1, or 3.4.5 with an actor), then rounds of
+repair run on the rope traces: swaps (3.4.2), unused data added back into
+gaps (3.4.4), gaps filled (3.4.3), and a check of gaps, noise and stretching
+per rope. "The process iterates until gaps, noise and rope stretching fall
+below acceptable standards or the algorithm fails to converge" (3.4): a
+round that changes nothing is a fixed point, so the loop also stops there.
+
+Order within a round: 3.4.4 fills gap locations (``m_x^i = ⊥``), so unused
+data is added before the gaps are filled; each new round starts from the
+measured and recovered samples again (the previous round's fill is
+dropped), so better swap repair and new additions reshape the fill.
+
+Tracking runs twice without an actor: a first pass gives traces from
+which the rope structure is inferred (or the user's structure is mapped
+onto), and a second pass is steered by that structure (gap bridging with
+eq. 3.10 and the stretch gate of eq. 3.4, see :func:`track_markers`).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from nrusd.capture.model import LabeledTraces, Provenance, UnlabeledFrames
+from nrusd.errors import ParameterError, require
+from nrusd.repair.gaps import GapParams, fill_gaps
+from nrusd.repair.stretch import is_stretched
+from nrusd.repair.swaps import METHODS as SWAP_METHODS
+from nrusd.repair.swaps import SwapParams, repair_swaps
+from nrusd.repair.unused import UnusedParams, add_unused
+from nrusd.rope.structure import RopeStructure
+from nrusd.track.actor import RopeSelection, track_rope_and_actor
+from nrusd.track.structure import infer_rope_structure, structure_from_ids
+from nrusd.track.tracker import TrackParams, TrackResult, match_source, score_labeling, track_markers
+
+# Samples a round keeps: what was measured or recovered from the input; fills are redone each round.
+KEPT_CODES = (Provenance.MEASURED, Provenance.SWAPPED, Provenance.RECOVERED_UNUSED)
+
+
+@dataclass(frozen=True)
+class RopeParams:
+    """Parameters of the whole rope chain; the nested stages keep their own parameter classes."""
+
+    track: TrackParams = TrackParams()
+    swaps: SwapParams = SwapParams()
+    gaps: GapParams = GapParams()
+    unused: UnusedParams = UnusedParams()
+    swap_method: str = field(
+        default="case",  # 3.4.2: brute force is O(n!) per stretched frame
+        metadata={"help": "3.4.2 swap search: case (candidates near close passes and long gaps) or brute"})
+    max_rounds: int = field(
+        default=3,  # 3.4: "some data ... required two or three rounds of processing"
+        metadata={"help": "3.4: most rounds of swaps / unused data / gaps / check"})
+    max_gap_share: float = field(
+        default=0.1,  # beyond a tenth synthesized, a rope is more estimate than capture
+        metadata={"help": "a rope converges when at most this share of its samples is synthesized"})
+    max_noise_share: float = field(
+        default=0.01,  # unused locations at a rope's filled samples, per rope sample: data it may still miss
+        metadata={"help": "... and at most this many unused locations lie at its filled samples per rope sample"})
+    max_stretch_share: float = field(
+        default=0.001,  # eq. 3.4: stretching is the symptom of swaps; allow one segment-frame in 1000
+        metadata={"help": "... and at most this share of its segment-frames is stretched (eq. 3.4)"})
+
+    def __post_init__(self) -> None:
+        for name, kind in (("track", TrackParams), ("swaps", SwapParams), ("gaps", GapParams), ("unused", UnusedParams)):
+            require(isinstance(getattr(self, name), kind), ParameterError, f"{name} must be a {kind.__name__}")
+        require(self.swap_method in SWAP_METHODS, ParameterError,
+                f"swap_method must be one of {', '.join(SWAP_METHODS)}, got {self.swap_method!r}")
+        require(isinstance(self.max_rounds, int) and self.max_rounds >= 1, ParameterError,
+                f"max_rounds must be a whole number >= 1, got {self.max_rounds!r}")
+        for name in ("max_gap_share", "max_noise_share", "max_stretch_share"):
+            value = getattr(self, name)
+            require(np.isfinite(value) and 0 <= value <= 1, ParameterError, f"{name} must be in [0, 1], got {value!r}")
+
+
+@dataclass(frozen=True)
+class RopeReconstruction:
+    """Result of :func:`reconstruct_ropes`.
+
+    Parameters
+    ----------
+    traces : LabeledTraces
+        Repaired rope traces (every rope marker has a sample in every frame
+        unless a gap could not be filled); provenance says what was measured.
+    unused : UnlabeledFrames
+        Input locations in no trace (rope or actor).
+    structure : RopeStructure
+        Ropes over ``traces`` columns.
+    actor_traces : LabeledTraces or None
+        Actor markers as traces of their own (3.4.5), unrepaired.
+    rounds : int
+        Repair rounds run.
+    converged : (R,) bool
+        Per rope: gaps, noise and stretching fell below the thresholds.
+    report : dict
+        Per-round and per-rope figures (JSON-ready).
+    """
+
+    traces: LabeledTraces
+    unused: UnlabeledFrames
+    structure: RopeStructure
+    actor_traces: LabeledTraces | None
+    rounds: int
+    converged: np.ndarray
+    report: dict
+
+
+def _drop_fills(traces: LabeledTraces) -> LabeledTraces:
+    """The traces with only measured and recovered samples; synthesized ones become gaps again."""
+    keep = np.isin(traces.provenance, KEPT_CODES)
+    return traces.replace(positions=np.where(keep[..., None], traces.positions, np.nan),
+                          provenance=np.where(keep, traces.provenance, Provenance.MISSING).astype(np.uint8))
+
+
+def _noise_near_ropes(traces: LabeledTraces, unused: UnlabeledFrames, structure: RopeStructure, radius: float) -> np.ndarray:
+    """(R,) number of unused locations within ``radius`` of a rope marker's synthesized sample, same frame.
+
+    Such a location may be the marker itself, which tracking and 3.4.4 did
+    not dare to take; unused points near measured samples (split duplicates,
+    2.4.1) are not counted, the rope misses nothing there.
+    """
+    counts = np.zeros(structure.n_ropes, dtype=np.int64)
+    if unused.n_points == 0:
+        return counts
+    rope_of = structure.rope_of_trace(traces.n_markers)
+    synthesized = traces.present & ~np.isin(traces.provenance, KEPT_CODES)
+    frame_index, column = np.nonzero(synthesized & (rope_of >= 0)[None, :])
+    if not len(frame_index):
+        return counts
+    # frames far apart along a fourth axis, so one tree answers every frame's query
+    separation = 10.0 * radius + 1e3
+    samples = np.column_stack([traces.positions[frame_index, column], frame_index * separation])
+    queries = np.column_stack([unused.positions, unused.frame_of_point() * separation])
+    distance, nearest = cKDTree(samples).query(queries, distance_upper_bound=radius)
+    near = nearest < len(samples)
+    np.add.at(counts, rope_of[column[nearest[near]]], 1)
+    return counts
+
+
+def check_ropes(traces: LabeledTraces, unused: UnlabeledFrames, structure: RopeStructure, params: RopeParams) -> list[dict]:
+    """Per rope: shares of synthesized samples, nearby unused locations and stretched segment-frames.
+
+    Returns one dict per rope with ``gap_share``, ``noise_share``,
+    ``stretch_share``, ``missing`` (samples still unfilled) and ``converged``.
+    """
+    stretched = is_stretched(traces.positions, structure, params.swaps.alpha)  # (F, S)
+    noise = _noise_near_ropes(traces, unused, structure, params.track.search_radius)
+    rows, first = [], 0
+    for index, rope in enumerate(structure.ropes):
+        codes = traces.provenance[:, rope]
+        n_samples = codes.size
+        n_segments = len(rope) - 1
+        stretch_share = float(stretched[:, first:first + n_segments].mean()) if n_segments else 0.0
+        first += n_segments
+        row = {
+            "rope": index,
+            "n_markers": int(len(rope)),
+            "gap_share": float((~np.isin(codes, KEPT_CODES)).mean()),
+            "missing": int((codes == Provenance.MISSING).sum()),
+            "noise_share": float(noise[index] / n_samples),
+            "stretch_share": stretch_share,
+        }
+        row["converged"] = bool(row["gap_share"] <= params.max_gap_share and row["noise_share"] <= params.max_noise_share
+                                and row["stretch_share"] <= params.max_stretch_share and row["missing"] == 0)
+        rows.append(row)
+    return rows
+
+
+def label_ropes(
+    frames: UnlabeledFrames,
+    params: TrackParams = TrackParams(),
+    *,
+    user_ropes: dict | None = None,
+    reverse: bool = False,
+    progress: Callable[[int], None] | None = None,
+) -> tuple[TrackResult, RopeStructure]:
+    """Label a rope scene twice: plainly (3.4.1), then steered by the rope structure found from it.
+
+    Parameters
+    ----------
+    frames : UnlabeledFrames
+    params : TrackParams
+    user_ropes : dict, optional
+        ``{"ropes": [[trace id, ...], ...], "rest_lengths": [[m, ...], ...]}`` instead of inferring.
+    reverse : bool
+    progress : callable, optional
+        Told about the frames of both passes.
+
+    Returns
+    -------
+    (TrackResult, RopeStructure)
+        The second pass's labeling (same trace ids as the first) and the structure over its columns.
+    """
+    first = track_markers(frames, params, reverse=reverse, progress=progress)
+    if user_ropes is not None:
+        structure = structure_from_ids(first.traces, user_ropes["ropes"], first.stationary_frames,
+                                       rest_lengths=user_ropes.get("rest_lengths"), at_end=reverse)
+    else:
+        structure = infer_rope_structure(first.traces, first.stationary_frames, params, at_end=reverse)
+    steered = track_markers(frames, params, reverse=reverse, structure=structure, progress=progress)
+    return steered, structure
+
+
+def _label_traces(frames, params, rope_selection, user_ropes, reverse, progress):
+    """Tracking stage: (rope TrackResult, structure over its columns, actor TrackResult or None)."""
+    if rope_selection is not None:
+        separated = track_rope_and_actor(frames, params.track, rope_selection, reverse=reverse,
+                                         direction_weights=(params.gaps.alpha, params.gaps.beta), progress=progress)
+        return separated.rope, separated.structure, separated.actor
+    steered, structure = label_ropes(frames, params.track, user_ropes=user_ropes, reverse=reverse, progress=progress)
+    return steered, structure, None
+
+
+def reconstruct_ropes(
+    frames: UnlabeledFrames,
+    params: RopeParams = RopeParams(),
+    *,
+    rope_selection: RopeSelection | None = None,
+    user_ropes: dict | None = None,
+    reverse: bool = False,
+    progress: Callable[[int], None] | None = None,
+) -> RopeReconstruction:
+    """Reconstruct rope motion from an unlabeled cloud (3.4, Fig. 3.2; items 1-9 of issue 3).
+
+    Parameters
+    ----------
+    frames : UnlabeledFrames
+        Raw cloud, metres; stationary at the start (at the end with ``reverse``).
+    params : RopeParams
+    rope_selection : RopeSelection, optional
+        For scenes with an actor (3.4.5): which prefix traces are rope markers.
+    user_ropes : dict, optional
+        ``{"ropes": [[trace id, ...], ...], "rest_lengths": [[m, ...], ...]}``
+        (rest lengths optional) instead of inferring the structure; ids as
+        ``nrusd track`` numbers the prefix traces. Not with ``rope_selection``.
+    reverse : bool
+        Track in reverse time (3.5, the dropping rope).
+    progress : callable, optional
+        Called with numbers of frames tracked.
+
+    Returns
+    -------
+    RopeReconstruction
+    """
+    require(rope_selection is None or user_ropes is None, ParameterError,
+            "give either a rope selection (actor scene) or the ropes themselves, not both")
+    tracked, structure, actor = _label_traces(frames, params, rope_selection, user_ropes, reverse, progress)
+    # 3.4.5: temporary markers only carry the segmentation through noise; the rope itself
+    # is then rebuilt by repairing swaps and gaps and adding unused data
+    traces = _drop_fills(tracked.traces)
+    unused = tracked.unused
+    rounds_report, n_swaps, n_recovered = [], 0, 0
+    checks, rounds = [], 0
+    for rounds in range(1, params.max_rounds + 1):
+        before = traces.provenance.copy()
+        traces, swap_report = repair_swaps(traces, structure, params.swaps, method=params.swap_method)
+        n_before = unused.n_points
+        traces, remaining = add_unused(traces, unused, structure, params.unused)
+        unused = remaining if remaining is not None else unused
+        kept = traces
+        traces = fill_gaps(traces, structure, params.gaps)
+        checks = check_ropes(traces, unused, structure, params)
+        added = n_before - unused.n_points
+        n_swaps += swap_report.n_swaps
+        n_recovered += added
+        rounds_report.append({"round": rounds, "swaps": swap_report.n_swaps, "swap_candidates": swap_report.n_candidates,
+                              "recovered_unused": added, "ropes": checks,
+                              "messages": list(swap_report.messages)})
+        unchanged = swap_report.n_swaps == 0 and added == 0 and np.array_equal(before, kept.provenance)
+        if all(row["converged"] for row in checks) or unchanged or rounds == params.max_rounds:
+            break
+        traces = _drop_fills(traces)
+    converged = np.array([row["converged"] for row in checks], dtype=bool)
+    report = {
+        "rounds": rounds,
+        "reverse": bool(reverse),
+        "n_ropes": structure.n_ropes,
+        "n_rope_markers": int(sum(len(r) for r in structure.ropes)),
+        "n_actor_markers": 0 if actor is None else int(actor.traces.n_markers),
+        "swaps": n_swaps,
+        "recovered_unused": n_recovered,
+        "unused_left": int(unused.n_points),
+        "converged": converged.tolist(),
+        "per_round": rounds_report,
+    }
+    if frames.labels is not None:
+        report["labeling"] = score_labeling(match_source(traces, frames), frames.labels).as_dict()
+        report["labeling_tracker"] = score_labeling(tracked.source, frames.labels).as_dict()
+    return RopeReconstruction(traces=traces, unused=unused, structure=structure,
+                              actor_traces=None if actor is None else actor.traces, rounds=rounds,
+                              converged=converged, report=report)

@@ -1,0 +1,235 @@
+"""Rope structure from the stationary prefix (3.4): which traces form a rope, in what order, how long.
+
+At rest the markers of one rope are close to their neighbours, so
+single-linkage clustering of the prefix mean positions (cut at
+``rope_link_distance``, or into ``n_ropes`` clusters) separates the ropes;
+vertical distances are weighted down (``hang_weight``) because ropes hang
+along gravity during the prefix (3.3), which tells ropes apart that hang
+as close together as their own markers. Along a rope the markers are ordered by a
+minimum spanning path: the depth-first walk of the minimum spanning tree
+from one end of its longest path, which follows the rope even when it
+does not hang straight. The walk starts at the higher end (the anchored
+end of a hanging rope). Rest segment lengths are the prefix distances
+between consecutive markers (m-bar of 3.4.2).
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.cluster.hierarchy import fcluster, linkage
+from scipy.sparse.csgraph import depth_first_order, minimum_spanning_tree, shortest_path
+from scipy.spatial.distance import pdist, squareform
+
+from nrusd.capture.model import LabeledTraces
+from nrusd.errors import CaptureContentError, ParameterError, require
+from nrusd.repair.gaps import midpoint_estimate
+from nrusd.rope.structure import RopeStructure
+
+UP_AXIS = 1  # Y up (DESIGN.md): the anchored end of a hanging rope is its highest marker
+
+
+def rest_positions(traces: LabeledTraces, stationary_frames: int, *, at_end: bool = False) -> np.ndarray:
+    """(M, 3) mean position of every trace over the stationary prefix (or suffix), metres; NaN if never seen."""
+    require(1 <= stationary_frames <= traces.n_frames, ParameterError,
+            f"stationary_frames must be 1..{traces.n_frames}, got {stationary_frames}")
+    window = traces.positions[-stationary_frames:] if at_end else traces.positions[:stationary_frames]
+    seen = np.isfinite(window[..., 0])
+    total = np.where(seen[..., None], window, 0.0).sum(axis=0)
+    counts = seen.sum(axis=0)
+    return np.where(counts[:, None] > 0, total / np.maximum(counts, 1)[:, None], np.nan)
+
+
+def order_along_rope(rest: np.ndarray) -> np.ndarray:
+    """Order of ``rest (K, 3)`` marker positions along one rope by a minimum spanning path.
+
+    Returns
+    -------
+    (K,) int64
+        Indices into ``rest``, starting at the higher end of the tree's longest path.
+    """
+    if len(rest) <= 2:
+        return np.argsort(-rest[:, UP_AXIS], kind="stable")
+    distances = squareform(pdist(rest))
+    # coincident markers would vanish from a sparse graph; a tiny floor keeps every edge
+    tree = minimum_spanning_tree(np.maximum(distances, 1e-12))
+    tree = tree + tree.T
+    # the two ends of the tree's longest path: farthest from any node, then farthest from that
+    end_a = int(np.argmax(shortest_path(tree, directed=False, indices=0)))
+    end_b = int(np.argmax(shortest_path(tree, directed=False, indices=end_a)))
+    start = end_a if rest[end_a, UP_AXIS] >= rest[end_b, UP_AXIS] else end_b
+    return depth_first_order(tree, start, directed=False, return_predecessors=False).astype(np.int64)
+
+
+def group_ropes(rest: np.ndarray, n_ropes: int, link_distance: float, hang_weight: float = 1.0) -> np.ndarray:
+    """(K,) int64 rope number of every marker by single linkage of rest positions ``rest (K, 3)``.
+
+    ``hang_weight`` scales the vertical (Y) part of distances: below 1, a
+    marker links to the one above or below it before one beside it, as on
+    ropes that hang along gravity during the prefix (3.3) -- needed when
+    ropes hang as close together as their own marker spacing.
+    """
+    if len(rest) == 1:
+        return np.zeros(1, dtype=np.int64)
+    scaled = rest * np.where(np.arange(3) == UP_AXIS, hang_weight, 1.0)
+    tree = linkage(scaled, method="single")
+    if n_ropes:
+        require(n_ropes <= len(rest), ParameterError, f"n_ropes={n_ropes} exceeds the {len(rest)} rope markers")
+        labels = fcluster(tree, n_ropes, criterion="maxclust")
+    else:
+        labels = fcluster(tree, link_distance, criterion="distance")
+    return labels.astype(np.int64) - 1
+
+
+def structure_from_rest(rest: np.ndarray, columns: np.ndarray, params) -> RopeStructure:
+    """Ropes over trace ``columns (K,)`` whose prefix means are ``rest (M, 3)`` (all columns).
+
+    ``params`` (TrackParams) gives ``n_ropes``, ``rope_link_distance`` and
+    ``hang_weight``. Ropes are numbered by the position of their first
+    (anchored) marker, along x then z, so the numbering does not depend on
+    trace numbering.
+    """
+    columns = np.asarray(columns, dtype=np.int64)
+    require(len(columns) > 0, CaptureContentError, "no rope markers to build a rope structure from")
+    points = rest[columns]
+    require(bool(np.isfinite(points).all()), CaptureContentError,
+            "a rope marker was never seen in the stationary prefix; its rest position is unknown")
+    group = group_ropes(points, params.n_ropes, params.rope_link_distance, params.hang_weight)
+    ropes = []
+    for g in np.unique(group):
+        members = np.nonzero(group == g)[0]
+        ropes.append(columns[members[order_along_rope(points[members])]])
+    ropes.sort(key=lambda rope: (round(float(rest[rope[0], 0]), 4), round(float(rest[rope[0], 2]), 4), int(rope[0])))
+    return RopeStructure.from_positions(ropes, rest)
+
+
+def infer_rope_structure(
+    traces: LabeledTraces,
+    stationary_frames: int,
+    params,
+    *,
+    columns: np.ndarray | None = None,
+    at_end: bool = False,
+) -> RopeStructure:
+    """Assign traces to ropes and order them along each rope from the stationary prefix (3.4).
+
+    Parameters
+    ----------
+    traces : LabeledTraces
+    stationary_frames : int
+        Length of the stationary prefix (suffix with ``at_end``, for reverse time).
+    params : TrackParams
+        Uses ``n_ropes``, ``rope_link_distance`` and ``hang_weight``.
+    columns : (K,) int, optional
+        The trace columns that are rope markers (default: all).
+
+    Returns
+    -------
+    RopeStructure
+        Rest lengths are prefix distances between consecutive markers.
+    """
+    rest = rest_positions(traces, stationary_frames, at_end=at_end)
+    columns = np.arange(traces.n_markers) if columns is None else np.asarray(columns, dtype=np.int64)
+    return structure_from_rest(rest, columns, params)
+
+
+def structure_from_ids(
+    traces: LabeledTraces,
+    rope_ids: list[list[int]],
+    stationary_frames: int,
+    *,
+    rest_lengths: list[list[float]] | None = None,
+    at_end: bool = False,
+) -> RopeStructure:
+    """Ropes, order and optionally rest lengths given by the user, as lists of trace ids.
+
+    Parameters
+    ----------
+    traces : LabeledTraces
+    rope_ids : list of list of int
+        Per rope, the trace ids in order from its first end.
+    stationary_frames : int
+        Prefix used for rest lengths the user does not give.
+    rest_lengths : list of list of float, optional
+        Per rope, the ``K_r - 1`` segment rest lengths in metres.
+    """
+    column_of = {int(i): c for c, i in enumerate(traces.ids)}
+    ropes = []
+    for r, ids in enumerate(rope_ids):
+        unknown = [i for i in ids if int(i) not in column_of]
+        require(not unknown, ParameterError, f"rope {r}: trace ids {unknown} are not in the traces")
+        ropes.append(np.array([column_of[int(i)] for i in ids], dtype=np.int64))
+    if rest_lengths is not None:
+        require(len(rest_lengths) == len(ropes), ParameterError,
+                f"need rest lengths for {len(ropes)} ropes, got {len(rest_lengths)}")
+        return RopeStructure(ropes=tuple(ropes), rest_lengths=tuple(np.asarray(l, float) for l in rest_lengths))
+    rest = rest_positions(traces, stationary_frames, at_end=at_end)
+    return RopeStructure.from_positions(ropes, rest)
+
+
+class StructuralEstimate:
+    """The ``N`` term of eq. 3.10: where the rope's shape puts a lost marker (eq. 3.5-3.8).
+
+    For a lost marker ``i`` with an adjacent marker ``j`` on its rope, eq. 3.5
+    has only one known end, the last sighting ``k`` of ``i``, so the segment
+    length is ``||m_i^k - m_j^k||`` and the preliminary position is ``m_i^k``
+    (the motion term ``V`` enters through eq. 3.10 instead). The direction
+    (eq. 3.7) blends the way from ``m_j`` now towards ``m~_i`` with the
+    direction from ``m_j`` across to the marker on ``i``'s other side (or,
+    at a rope end, from the marker beyond ``j`` to ``j``).
+
+    Parameters
+    ----------
+    structure : RopeStructure
+        Ropes over the tracker's trace columns.
+    n_traces : int
+        All traces the tracker follows (rope and actor).
+    alpha, beta : float
+        Eq. 3.7 weights.
+    emit_temporary : bool
+        Output the bridged locations as temporary markers (3.4.5); otherwise
+        they only steer the search and the trace keeps a gap.
+    """
+
+    def __init__(self, structure: RopeStructure, n_traces: int, alpha: float = 1.0, beta: float = 1.0,
+                 *, emit_temporary: bool = False) -> None:
+        self.emit_temporary = emit_temporary
+        self.enabled = np.zeros(n_traces, dtype=bool)
+        self.adjacent = np.full(n_traces, -1, dtype=np.int64)  # j
+        self.across_from = np.full(n_traces, -1, dtype=np.int64)  # start of the eq. 3.7 direction
+        self.across_to = np.full(n_traces, -1, dtype=np.int64)  # end of the eq. 3.7 direction
+        for rope in structure.ropes:
+            self.enabled[rope] = True
+            for place, column in enumerate(rope):
+                if len(rope) < 2:
+                    continue
+                j = rope[place - 1] if place > 0 else rope[1]
+                other = rope[place + 1] if 0 < place < len(rope) - 1 else -1
+                self.adjacent[column] = j
+                if other >= 0:
+                    self.across_from[column], self.across_to[column] = j, other
+                elif len(rope) >= 3:
+                    beyond = rope[place - 2] if place > 0 else rope[2]
+                    self.across_from[column], self.across_to[column] = beyond, j
+        self.alpha, self.beta = alpha, beta
+        self.seen_i = np.full((n_traces, 3), np.nan)
+        self.seen_j = np.full((n_traces, 3), np.nan)
+
+    def observe(self, located: np.ndarray, matched: np.ndarray) -> None:
+        """Remember where each matched marker and its neighbour were (the ``k`` of eq. 3.5)."""
+        self.seen_i[matched] = located[matched]
+        has_j = matched & (self.adjacent >= 0)
+        self.seen_j[has_j] = located[self.adjacent[has_j]]
+
+    def estimate(self, located: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """(len(rows), 3) ``N`` of traces ``rows`` from this frame's ``located (M, 3)`` positions; NaN if unknown."""
+        out = np.full((len(rows), 3), np.nan)
+        has_j = self.adjacent[rows] >= 0
+        rows, where = rows[has_j], np.nonzero(has_j)[0]
+        if not len(rows):
+            return out
+        j = self.adjacent[rows]
+        across = np.full((len(rows), 3), np.nan)
+        has = self.across_from[rows] >= 0
+        across[has] = located[self.across_to[rows[has]]] - located[self.across_from[rows[has]]]
+        seen_i, seen_j = self.seen_i[rows], self.seen_j[rows]
+        out[where] = midpoint_estimate(seen_i, seen_i, seen_j, seen_j, located[j], across, self.alpha, self.beta)
+        return out

@@ -1,0 +1,613 @@
+"""Second round of clustering: forward-differencing tracking (dissertation 3.4.1, Fig. 3.3).
+
+After the stationary prefix has fixed the number and rest positions of the
+markers (:mod:`nrusd.track.clustering`), every later frame is labeled by
+predicting each trace's location with forward differencing of order ``s``
+(eq. 3.1-3.2, :mod:`nrusd.track.forward_difference`), searching the
+neighbourhood of the prediction with a KD-tree, and assigning the nearest
+provisional location. A location claimed by several traces stays with the
+closest trace; the others get a gap. Locations no trace takes are unused
+data (3.4.4 may add them back later).
+
+Given the rope structure (from a first pass, :func:`nrusd.track.pipeline.label_ropes`),
+the second round goes beyond the seed, using only the seed's own
+assumptions: a match that would stretch a rope segment (eq. 3.4) is
+refused; a trace lost for long is found again only next to a found
+neighbour; and optionally (``bridge_gaps``) a trace in a gap is searched
+for at eq. 3.10's blend of its velocity and its rope neighbours (3.4.5
+without temporary markers).
+A trace found again restarts its differences from that sample.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, Protocol
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+from scipy.spatial import cKDTree
+
+from nrusd.capture.model import LabeledTraces, Provenance, UnlabeledFrames
+from nrusd.errors import CaptureContentError, ParameterError, require
+from nrusd.rope.structure import RopeStructure
+from nrusd.track.clustering import cluster_stationary_prefix, keep_closest
+from nrusd.track.forward_difference import MAX_ORDER, predict_positions, weight_table
+from nrusd.track.structure import StructuralEstimate
+
+ASSIGNMENTS = ("nearest", "optimal")
+# Beyond two frames of dead reckoning an acceleration term only amplifies the
+# jitter of the last samples, so a trace in a gap extrapolates at most its velocity.
+COAST_ORDER = 2
+
+
+@dataclass(frozen=True)
+class TrackParams:
+    """Parameters of clustering and tracking (3.4.1) and of rope-structure inference (3.4)."""
+
+    gamma: tuple[float, float, float] = field(
+        default=(0.02, 0.02, 0.02),  # 3.4.1 gamma: allowed movement per axis during the prefix, m
+        metadata={"help": "3.4.1 gamma: max movement of a marker along x, y, z during the stationary prefix, metres"})
+    min_points: int = field(
+        default=0,  # 3.4.1 minPoints; 0 = a quarter of the prefix frames, the ratio of Fig. 4.9
+        metadata={"help": "3.4.1 minPoints: locations a prefix trace needs to be kept; 0 = a quarter of the prefix"})
+    order: int = field(
+        default=2,  # eq. 3.1-3.2 s; 2 = constant velocity, the most robust to jitter at 100 Hz
+        metadata={"help": "eq. 3.1-3.2: forward-differencing order s (1 hold, 2 velocity, 3 acceleration)"})
+    search_radius: float = field(
+        default=0.04,  # Fig. 3.3 neighbourhood of D_j^i, m; half the ~8 cm marker spacing of a rope
+        metadata={"help": "Fig. 3.3: radius of the neighbourhood searched around a predicted location, metres"})
+    gap_radius_growth: float = field(
+        default=0.1,  # the prediction drifts while a trace coasts through a gap; grow the neighbourhood
+        metadata={"help": "growth of the search radius per frame a trace has been in a gap (fraction)"})
+    max_coast_frames: int = field(
+        default=10,  # 0.1 s at 100 Hz; beyond it a lost trace waits where it was last seen
+        metadata={"help": "frames a trace in a gap keeps extrapolating its velocity before holding still"})
+    stationary_seconds: float = field(
+        default=1.0,  # 3.4.1: "stationary for approximately one second"
+        metadata={"help": "3.4.1: length of the stationary prefix, seconds"})
+    assignment: str = field(
+        default="nearest",  # Fig. 3.3; "optimal" is a Hungarian assignment on the same neighbourhoods
+        metadata={"help": "nearest (Fig. 3.3 rule, the seed's) or optimal (Hungarian assignment)"})
+    bridge_gaps: bool = field(
+        default=False,  # eq. 3.10 for every rope trace in a gap: more recall, but measured less accurate on the rigs
+        metadata={"help": "steer the search for a marker in a gap by its rope neighbours (eq. 3.10)"})
+    stretch_gate: float = field(
+        default=0.15,  # eq. 3.4 alpha, [0.1, 0.15]: a rope does not stretch, so such a match is wrong
+        metadata={"help": "eq. 3.4: refuse a match that stretches a rope segment beyond (1 + this) x rest; 0 = off"})
+    hang_weight: float = field(
+        default=0.5,  # 3.3: ropes hang vertically in the prefix, so vertical neighbours link first
+        metadata={"help": "weight of vertical distance when grouping prefix markers into ropes (1 = isotropic)"})
+    n_ropes: int = field(
+        default=0,  # 3.4: number of ropes; 0 = split where markers are farther apart than rope_link_distance
+        metadata={"help": "number of ropes in the scene; 0 = infer from rope_link_distance"})
+    rope_link_distance: float = field(
+        default=0.16,  # m, after hang_weight: vertical neighbours up to 0.32 m apart, side by side up to 0.16 m
+        metadata={"help": "largest rest distance between neighbouring markers on one rope, metres"})
+
+    def __post_init__(self) -> None:
+        gamma = tuple(float(g) for g in np.atleast_1d(self.gamma))
+        require(len(gamma) == 3 and all(np.isfinite(g) and g > 0 for g in gamma), ParameterError,
+                f"gamma must be three positive lengths in metres, got {self.gamma!r}")
+        object.__setattr__(self, "gamma", gamma)
+        require(self.min_points >= 0, ParameterError, f"min_points must be >= 0, got {self.min_points}")
+        require(1 <= self.order <= MAX_ORDER, ParameterError, f"order must be 1..{MAX_ORDER}, got {self.order}")
+        require(np.isfinite(self.search_radius) and self.search_radius > 0, ParameterError,
+                f"search_radius must be a positive length, got {self.search_radius}")
+        require(np.isfinite(self.gap_radius_growth) and self.gap_radius_growth >= 0, ParameterError,
+                f"gap_radius_growth must be >= 0, got {self.gap_radius_growth}")
+        require(self.max_coast_frames >= 0, ParameterError, f"max_coast_frames must be >= 0, got {self.max_coast_frames}")
+        require(np.isfinite(self.stationary_seconds) and self.stationary_seconds > 0, ParameterError,
+                f"stationary_seconds must be positive, got {self.stationary_seconds}")
+        require(self.assignment in ASSIGNMENTS, ParameterError,
+                f"assignment must be one of {', '.join(ASSIGNMENTS)}, got {self.assignment!r}")
+        require(np.isfinite(self.stretch_gate) and self.stretch_gate >= 0, ParameterError,
+                f"stretch_gate must be >= 0, got {self.stretch_gate}")
+        require(np.isfinite(self.hang_weight) and self.hang_weight > 0, ParameterError,
+                f"hang_weight must be positive, got {self.hang_weight}")
+        require(self.n_ropes >= 0, ParameterError, f"n_ropes must be >= 0, got {self.n_ropes}")
+        require(np.isfinite(self.rope_link_distance) and self.rope_link_distance > 0, ParameterError,
+                f"rope_link_distance must be a positive length, got {self.rope_link_distance}")
+
+    def stationary_frame_count(self, rate: float, n_frames: int) -> int:
+        """Frames in the stationary prefix at ``rate`` Hz, at least 1 and at most ``n_frames``."""
+        return int(min(max(round(self.stationary_seconds * rate), 1), n_frames))
+
+    def min_points_for(self, n_prefix: int) -> int:
+        """minPoints for a prefix of ``n_prefix`` frames (resolves the 0 default)."""
+        return self.min_points if self.min_points else max(1, n_prefix // 4)
+
+
+@dataclass(frozen=True)
+class TrackResult:
+    """Labeled traces and what was left over.
+
+    Parameters
+    ----------
+    traces : LabeledTraces
+        One trace per prefix cluster, provenance MEASURED or MISSING (and
+        TEMPORARY for rope traces tracked through an actor scene, 3.4.5).
+        Trace ids are the prefix cluster numbers: unique, and a marker keeps
+        its id for the whole session.
+    unused : UnlabeledFrames
+        Every input location in no trace (noise, ghosts, missed markers),
+        with the input's labels if it had any;
+        ``traces`` measured samples + ``unused.n_points == frames.n_points``.
+    stationary_frames : int
+        Length of the stationary prefix (at the end of the session when ``reverse``).
+    source : (F, M) int64
+        Index into the input ``frames.positions`` of every measured sample; -1 elsewhere.
+    unused_source : (U,) int64
+        Index into the input ``frames.positions`` of every unused location.
+    reverse : bool
+        The session was processed in reverse time (3.5): the prefix is the last frames.
+    """
+
+    traces: LabeledTraces
+    unused: UnlabeledFrames
+    stationary_frames: int
+    source: np.ndarray
+    unused_source: np.ndarray
+    reverse: bool = False
+
+    @property
+    def stationary_slice(self) -> slice:
+        """The frames of the stationary prefix (or suffix, in reverse time)."""
+        n = self.traces.n_frames
+        return slice(n - self.stationary_frames, n) if self.reverse else slice(0, self.stationary_frames)
+
+
+class TemporaryMarkerModel(Protocol):
+    """What the tracker needs to keep traces alive with temporary markers (3.4.5)."""
+
+    enabled: np.ndarray  # (M,) bool: traces bridged through gaps by eq. 3.10
+    emit_temporary: bool  # output the bridged locations as temporary markers (else they stay gaps)
+
+    def observe(self, located: np.ndarray, matched: np.ndarray) -> None:
+        """Called every frame with the (M, 3) locations and the (M,) mask of traces that found one."""
+
+    def estimate(self, located: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """(len(rows), 3) structure-based location N (eq. 3.5-3.8) of traces ``rows``; NaN where unknown.
+
+        ``located`` (M, 3) holds this frame's locations where found, the predictions elsewhere.
+        """
+
+
+@dataclass
+class _TrackState:
+    """Per-trace state carried from frame to frame."""
+
+    history: np.ndarray  # (S, M, 3): history[w - 1] = location w frames ago (measured, or predicted in a gap)
+    n_history: np.ndarray  # (M,) int: how many history rows hold a location
+    gap_length: np.ndarray  # (M,) int: frames since the last measured location
+    n_temporary: np.ndarray  # (M,) int: consecutive temporary markers (3.4.5)
+
+
+def reverse_frames(frames: UnlabeledFrames) -> tuple[UnlabeledFrames, np.ndarray]:
+    """The capture in reverse time order (3.5) and, per reversed point, its index in ``frames``."""
+    frame_of_point = frames.frame_of_point()
+    permutation = np.argsort(-frame_of_point, kind="stable")
+    reversed_frames = UnlabeledFrames(
+        positions=frames.positions[permutation],
+        frame_offsets=np.concatenate([[0], np.cumsum(frames.counts[::-1])]),
+        meta=frames.meta,
+        labels=None if frames.labels is None else frames.labels[permutation],
+    )
+    return reversed_frames, permutation
+
+
+def unused_frames(frames: UnlabeledFrames, is_used: np.ndarray) -> tuple[UnlabeledFrames, np.ndarray]:
+    """The locations of ``frames`` where ``is_used`` (P,) is False, as a capture, and their indices."""
+    index = np.nonzero(~is_used)[0]
+    counts = np.bincount(frames.frame_of_point()[index], minlength=frames.n_frames)
+    unused = UnlabeledFrames(
+        positions=frames.positions[index],
+        frame_offsets=np.concatenate([[0], np.cumsum(counts)]),
+        meta=frames.meta,
+        labels=None if frames.labels is None else frames.labels[index],
+    )
+    return unused, index
+
+
+def _match_nearest(tree: cKDTree, locations: np.ndarray, predicted: np.ndarray, radius: np.ndarray,
+                   candidates: np.ndarray | None = None, taken: np.ndarray | None = None):
+    """Fig. 3.3: each candidate trace takes its nearest location within its radius; conflicts go to the closest.
+
+    ``tree`` holds the frame's ``locations``; ``candidates`` (default all
+    traces) are the traces that search; locations already ``taken`` are skipped.
+    Returns (trace indices, location indices) of the matches.
+    """
+    n_locations = len(locations)
+    if candidates is not None:
+        predicted, radius = predicted[candidates], radius[candidates]
+    bound = float(radius.max())
+    if taken is None:
+        distance, nearest = tree.query(predicted, distance_upper_bound=bound)
+    else:
+        k = min(4, n_locations)  # the nearest free location is among the few nearest
+        distance, nearest = tree.query(predicted, k=k, distance_upper_bound=bound)
+        distance, nearest = distance.reshape(len(predicted), k), nearest.reshape(len(predicted), k)
+        free = nearest < n_locations
+        free[free] = ~taken[nearest[free]]
+        first = np.argmax(free, axis=1)
+        rows = np.arange(len(predicted))
+        distance = np.where(free[rows, first], distance[rows, first], np.inf)
+        nearest = nearest[rows, first]
+    ok = distance <= radius
+    trace_index = np.nonzero(ok)[0] if candidates is None else candidates[ok]
+    point_index, distance = nearest[ok], distance[ok]
+    if np.bincount(point_index, minlength=1).max(initial=0) <= 1:
+        return trace_index, point_index  # no location claimed twice (the usual frame)
+    keep = keep_closest(point_index, distance)
+    return trace_index[keep], point_index[keep]
+
+
+def _match_optimal(tree: cKDTree, locations: np.ndarray, predicted: np.ndarray, radius: np.ndarray,
+                   candidates: np.ndarray | None = None, taken: np.ndarray | None = None):
+    """Minimum-total-distance one-to-one assignment within the same neighbourhoods (Hungarian)."""
+    candidates = np.arange(len(predicted)) if candidates is None else candidates
+    cost = np.linalg.norm(predicted[candidates, None, :] - locations[None, :, :], axis=2)
+    allowed = cost <= radius[candidates, None]
+    if taken is not None:
+        allowed &= ~taken[None, :]
+    # out-of-neighbourhood pairs cost more than any allowed set of pairs, so they are taken only when forced
+    big = 1.0 + float(cost[allowed].sum()) if allowed.any() else 1.0
+    rows, cols = linear_sum_assignment(np.where(allowed, cost, big))
+    ok = allowed[rows, cols]
+    return candidates[rows[ok]], cols[ok]
+
+
+def _drop_stretched(point_of: np.ndarray, locations: np.ndarray, predicted: np.ndarray, pairs: np.ndarray,
+                    limit: np.ndarray, only: np.ndarray | None = None) -> None:
+    """Undo assignments that would stretch a rope segment (eq. 3.4), in place.
+
+    Of the two ends of a stretched segment, the one farther from its
+    prediction loses its location (it is the likelier wrong match); with
+    ``only``, just those traces may lose theirs (the other end was accepted before).
+    """
+    a, b = pairs[:, 0], pairs[:, 1]
+    both = (point_of[a] >= 0) & (point_of[b] >= 0)
+    if not both.any():
+        return
+    a, b, limit = a[both], b[both], limit[both]
+    pa, pb = locations[point_of[a]], locations[point_of[b]]
+    stretched = np.einsum("ij,ij->i", pa - pb, pa - pb) > limit
+    if not stretched.any():
+        return
+    a, b, pa, pb = a[stretched], b[stretched], pa[stretched], pb[stretched]
+    miss_a = np.einsum("ij,ij->i", pa - predicted[a], pa - predicted[a])
+    miss_b = np.einsum("ij,ij->i", pb - predicted[b], pb - predicted[b])
+    if only is None:
+        suspect = np.where(miss_a >= miss_b, a, b)
+    else:  # pairs of two earlier-accepted ends were checked before and are not stretched
+        suspect = np.where(np.isin(a, only), a, b)
+    point_of[suspect] = -1
+
+
+def _drop_unanchored(point_of: np.ndarray, is_lost: np.ndarray, pairs: np.ndarray) -> None:
+    """A trace lost for long may only take a location next to a found rope neighbour, in place.
+
+    Its prediction has drifted, so a location near it is as likely another
+    lost marker; a found neighbour (checked by the stretch gate) anchors it.
+    """
+    candidates = is_lost & (point_of >= 0)
+    if not candidates.any():
+        return
+    found = point_of >= 0
+    anchors = np.zeros(len(point_of), dtype=np.int64)
+    np.add.at(anchors, pairs[:, 0], found[pairs[:, 1]])
+    np.add.at(anchors, pairs[:, 1], found[pairs[:, 0]])
+    point_of[candidates & (anchors == 0)] = -1
+
+
+def track_from_prefix(
+    frames: UnlabeledFrames,
+    params: TrackParams,
+    initial_source: np.ndarray,
+    initial_means: np.ndarray,
+    *,
+    temporary: TemporaryMarkerModel | None = None,
+    segments: tuple[np.ndarray, np.ndarray] | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Label every frame after the prefix by forward-differencing prediction (second round, 3.4.1).
+
+    Parameters
+    ----------
+    frames : UnlabeledFrames
+        The capture, in processing order.
+    params : TrackParams
+    initial_source : (n_prefix, M) int64
+        Prefix labeling from the first round (-1 for a gap).
+    initial_means : (M, 3) float64
+        Prefix mean of every trace, metres (stands in for prefix gaps).
+    temporary : TemporaryMarkerModel, optional
+        Bridges its ``enabled`` traces through gaps by predicting
+        ``F = alpha V + (1 - alpha) N`` (eq. 3.10), and outputs those
+        locations as temporary markers if it says so (3.4.5).
+    segments : ((S, 2) int, (S,) float), optional
+        Rope segments as trace-column pairs and their rest lengths, metres;
+        a match that would stretch one beyond ``1 + params.stretch_gate`` times
+        its rest length (eq. 3.4) is refused.
+    progress : callable, optional
+        Called with the number of frames done since the last call.
+
+    Returns
+    -------
+    source : (F, M) int64
+        Index into ``frames.positions`` of every measured sample, -1 elsewhere.
+    temporary_positions : (F, M, 3) float64
+        Temporary markers (3.4.5), NaN elsewhere.
+    is_temporary : (F, M) bool
+    """
+    n_prefix, n_traces = initial_source.shape
+    n_frames = frames.n_frames
+    order = params.order
+    source = np.full((n_frames, n_traces), -1, dtype=np.int64)
+    source[:n_prefix] = initial_source
+    temporary_positions = np.full((n_frames, n_traces, 3), np.nan)
+    is_temporary = np.zeros((n_frames, n_traces), dtype=bool)
+    # Seed the history with the prefix's last samples; the prefix is stationary, so its mean fills gaps.
+    history = np.empty((order, n_traces, 3))
+    for w in range(1, order + 1):
+        row = initial_source[max(n_prefix - w, 0)]
+        history[w - 1] = np.where((row >= 0)[:, None], frames.positions[np.maximum(row, 0)], initial_means)
+    state = _TrackState(history=history, n_history=np.full(n_traces, order), gap_length=np.zeros(n_traces, np.int64),
+                        n_temporary=np.zeros(n_traces, np.int64))
+    table = weight_table(order)
+    match = _match_nearest if params.assignment == "nearest" else _match_optimal
+    enabled = temporary.enabled if temporary is not None else np.zeros(n_traces, dtype=bool)
+    gate = None
+    if segments is not None and len(segments[0]) and params.stretch_gate > 0:
+        gate = (segments[0], ((1.0 + params.stretch_gate) * segments[1]) ** 2)  # squared, compared with squared lengths
+    offsets, positions = frames.frame_offsets, frames.positions
+    step = max(1, (n_frames - n_prefix) // 100)
+    full_weights = table[order]
+    base_radius = np.full(n_traces, params.search_radius)
+    growth = params.search_radius * params.gap_radius_growth
+    for i in range(n_prefix, n_frames):
+        lo, hi = offsets[i], offsets[i + 1]
+        locations = positions[lo:hi]
+        gap_length = state.gap_length
+        if gap_length.any() or (state.n_history < order).any():
+            orders = np.minimum(state.n_history, order)
+            coasting = gap_length > 0
+            orders[coasting] = np.minimum(orders[coasting], COAST_ORDER)
+            orders[gap_length > params.max_coast_frames] = 1
+            predicted = predict_positions(state.history, orders, table)
+            radius = base_radius + growth * np.minimum(gap_length, params.max_coast_frames)
+        else:  # every trace found last frame: full order, plain neighbourhood
+            predicted = np.tensordot(full_weights, state.history, axes=1)
+            radius = base_radius
+        point_of = np.full(n_traces, -1, dtype=np.int64)  # this frame's location of each trace
+        tree = None
+        if hi > lo:
+            # a frame holds tens of locations: one leaf, no balancing, is the fastest tree to build
+            tree = cKDTree(locations, leafsize=64, balanced_tree=False, compact_nodes=False)
+            trace_index, point_index = match(tree, locations, predicted, radius)
+            point_of[trace_index] = point_index
+            if gate is not None:
+                _drop_stretched(point_of, locations, predicted, *gate)
+                _drop_unanchored(point_of, gap_length > params.max_coast_frames, gate[0])
+        matched = point_of >= 0
+        current = np.full((n_traces, 3), np.nan)
+        current[matched] = locations[point_of[matched]]
+        next_history = predicted
+        need = enabled & ~matched
+        if need.any():
+            state.n_temporary[need] += 1
+            # eq. 3.10 with alpha = 1 / (consecutive temporaries) is F = V on a gap's first frame,
+            # which already found nothing; blend, and search again, from the second frame on
+            rows = np.nonzero(need & (state.n_temporary > 1))[0]
+            if len(rows):
+                alpha = 1.0 / state.n_temporary[rows, None]
+                located = np.where(matched[:, None], current, predicted)
+                structural = temporary.estimate(located, rows)
+                blend = np.where(np.isfinite(structural), alpha * predicted[rows] + (1 - alpha) * structural,
+                                 predicted[rows])
+                next_history = predicted.copy()
+                next_history[rows] = blend
+                # a blend close to V would only repeat the search that failed
+                moved = np.einsum("ij,ij->i", blend - predicted[rows], blend - predicted[rows]) > (0.25 * radius[rows]) ** 2
+                retry = rows[moved]
+                if tree is not None and len(retry):
+                    taken = np.zeros(hi - lo, dtype=bool)
+                    taken[point_of[matched]] = True
+                    trace_index, point_index = match(tree, locations, next_history, radius, retry, taken)
+                    point_of[trace_index] = point_index
+                    if gate is not None:
+                        _drop_stretched(point_of, locations, next_history, *gate, only=trace_index)
+                        _drop_unanchored(point_of, gap_length > params.max_coast_frames, gate[0])
+                    found = retry[point_of[retry] >= 0]
+                    matched[found] = True
+                    current[found] = locations[point_of[found]]
+            if temporary.emit_temporary:
+                still = need & ~matched
+                temporary_positions[i, still] = next_history[still]
+                is_temporary[i, still] = True
+        if temporary is not None:
+            temporary.observe(current, matched)
+        source[i, matched] = lo + point_of[matched]
+        state.n_temporary[matched] = 0
+        state.history[1:] = state.history[:-1]
+        state.history[0] = next_history
+        state.history[0, matched] = current[matched]
+        # a trace found again after a gap restarts its differences: the predicted samples
+        # in its history would give it a false velocity
+        state.n_history = np.where(matched & (gap_length > 0), 1, np.minimum(state.n_history + 1, order))
+        state.gap_length = np.where(matched, 0, gap_length + 1)
+        if progress is not None and (i - n_prefix) % step == step - 1:
+            progress(step)
+    return source, temporary_positions, is_temporary
+
+
+def assemble_result(
+    frames: UnlabeledFrames,
+    source: np.ndarray,
+    n_prefix: int,
+    *,
+    ids: np.ndarray | None = None,
+    temporary_positions: np.ndarray | None = None,
+    is_temporary: np.ndarray | None = None,
+    extra_used: np.ndarray | None = None,
+) -> TrackResult:
+    """Traces and unused data from a labeling ``source (F, M)`` of ``frames`` (in processing order).
+
+    ``extra_used`` (P,) bool marks locations that belong to traces kept elsewhere (e.g. actor traces)
+    so they are not counted as unused here.
+    """
+    present = source >= 0
+    positions = np.full(source.shape + (3,), np.nan)
+    positions[present] = frames.positions[source[present]]
+    provenance = np.where(present, Provenance.MEASURED, Provenance.MISSING).astype(np.uint8)
+    if is_temporary is not None:
+        positions[is_temporary] = temporary_positions[is_temporary]
+        provenance[is_temporary] = Provenance.TEMPORARY
+    is_used = np.zeros(frames.n_points, dtype=bool) if extra_used is None else extra_used.copy()
+    is_used[source[present]] = True
+    unused, unused_source = unused_frames(frames, is_used)
+    traces = LabeledTraces(positions=positions, provenance=provenance, meta=frames.meta, ids=ids)
+    return TrackResult(traces=traces, unused=unused, stationary_frames=n_prefix, source=source,
+                       unused_source=unused_source)
+
+
+def in_forward_time(result: TrackResult, permutation: np.ndarray, frames: UnlabeledFrames) -> TrackResult:
+    """Turn a result computed on :func:`reverse_frames` output back into forward time."""
+    source = result.source[::-1]
+    source = np.where(source >= 0, permutation[np.maximum(source, 0)], -1)
+    traces = result.traces.replace(positions=result.traces.positions[::-1],
+                                   provenance=result.traces.provenance[::-1], meta=frames.meta)
+    is_used = np.ones(frames.n_points, dtype=bool)
+    is_used[permutation[result.unused_source]] = False
+    unused, unused_source = unused_frames(frames, is_used)
+    return TrackResult(traces=traces, unused=unused, stationary_frames=result.stationary_frames, source=source,
+                       unused_source=unused_source, reverse=True)
+
+
+def check_trackable(frames: UnlabeledFrames) -> None:
+    """Refuse captures that cannot be tracked, with a message naming the problem."""
+    require(frames.n_points > 0, CaptureContentError, "the capture has no marker locations in any frame")
+    require(frames.n_frames >= 2, CaptureContentError, "tracking needs at least two frames")
+
+
+def track_markers(
+    frames: UnlabeledFrames,
+    params: TrackParams = TrackParams(),
+    *,
+    reverse: bool = False,
+    structure: RopeStructure | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> TrackResult:
+    """Label an unlabeled capture into marker traces (3.4.1: both rounds of clustering).
+
+    Parameters
+    ----------
+    frames : UnlabeledFrames
+        The raw point cloud, metres. Its first ``params.stationary_seconds``
+        (its last, with ``reverse``) must be stationary.
+    params : TrackParams
+    reverse : bool
+        Process in reverse time (3.5, e.g. a rope that drops and comes to rest);
+        the result is still in forward time.
+    structure : RopeStructure, optional
+        Ropes over the prefix traces (as numbered by a previous run on the same
+        input): bridges gaps (eq. 3.10) and refuses stretching matches (eq. 3.4).
+    progress : callable, optional
+        Called with the number of frames processed since the last call.
+
+    Returns
+    -------
+    TrackResult
+    """
+    check_trackable(frames)
+    work, permutation = reverse_frames(frames) if reverse else (frames, None)
+    n_prefix = params.stationary_frame_count(frames.rate, frames.n_frames)
+    clusters = cluster_stationary_prefix(work, n_prefix, np.asarray(params.gamma), params.min_points_for(n_prefix))
+    bridge = segments = None
+    if structure is not None:
+        # Deliberate extension of the seed: 3.4.1 lets a trace jump to a marker of another rope
+        # and leaves a trace in a gap to its own stale velocity. With the rope structure known
+        # (from a first pass, or the user) stretching matches are refused, and with bridge_gaps
+        # the search for a trace in a gap follows eq. 3.10 as in 3.4.5 -- the trace keeps a gap,
+        # no temporary marker, for 3.4.3 to fill.
+        require(all(int(r.max(initial=-1)) < clusters.n_traces for r in structure.ropes), ParameterError,
+                f"the rope structure names trace columns beyond the {clusters.n_traces} prefix traces")
+        segments = structure.segments()
+        if params.bridge_gaps:
+            bridge = StructuralEstimate(structure, clusters.n_traces)
+    if progress is not None:
+        progress(n_prefix)
+    source, _, _ = track_from_prefix(work, params, clusters.source, clusters.means, temporary=bridge,
+                                     segments=segments, progress=progress)
+    result = assemble_result(work, source, n_prefix)
+    return in_forward_time(result, permutation, frames) if reverse else result
+
+
+@dataclass(frozen=True)
+class LabelingScores:
+    """Labeling accuracy against the true marker of every input location.
+
+    ``accuracy`` is the share of measured trace samples that come from the
+    true marker their trace stands for (each trace stands for the marker
+    supplying most of its samples); ``recall`` is the share of the true
+    markers' locations that ended up in their marker's trace.
+    """
+
+    accuracy: float
+    recall: float
+    n_measured: int
+    n_correct: int
+    marker_of_trace: np.ndarray  # (M,) int64, -1 for a trace of ghosts only
+
+    def as_dict(self) -> dict:
+        return {"accuracy": self.accuracy, "recall": self.recall, "n_measured": self.n_measured,
+                "n_correct": self.n_correct}
+
+
+def score_labeling(source: np.ndarray, labels: np.ndarray) -> LabelingScores:
+    """Score a labeling ``source (F, M)`` (indices into the input) against ``labels (P,)`` (-1 ghost)."""
+    present = source >= 0
+    trace_of_sample = np.broadcast_to(np.arange(source.shape[1]), source.shape)[present]
+    label_of_sample = labels[source[present]]
+    n_labels = int(max(labels.max(initial=-1), label_of_sample.max(initial=-1))) + 2
+    votes = np.zeros((source.shape[1], n_labels), dtype=np.int64)
+    np.add.at(votes, (trace_of_sample, label_of_sample + 1), 1)  # column 0 counts ghosts
+    marker_of_trace = votes.argmax(axis=1) - 1
+    correct = (label_of_sample == marker_of_trace[trace_of_sample]) & (label_of_sample >= 0)
+    n_measured = int(present.sum())
+    n_true = int((labels >= 0).sum())
+    return LabelingScores(
+        accuracy=float(correct.sum() / n_measured) if n_measured else 0.0,
+        recall=float(correct.sum() / n_true) if n_true else 0.0,
+        n_measured=n_measured,
+        n_correct=int(correct.sum()),
+        marker_of_trace=marker_of_trace,
+    )
+
+
+def match_source(traces: LabeledTraces, frames: UnlabeledFrames) -> np.ndarray:
+    """(F, M) int64 index into ``frames.positions`` of every trace sample copied from the input, -1 elsewhere.
+
+    Repairs move input locations between traces (swaps, 3.4.2) and from the
+    unused data into traces (3.4.4) without changing them, so an exact
+    match of frame and coordinates recovers where each sample came from.
+    """
+    copied = np.isin(traces.provenance, [Provenance.MEASURED, Provenance.SWAPPED, Provenance.RECOVERED_UNUSED])
+    frame_index, column = np.nonzero(copied)
+    keys = np.concatenate([
+        np.column_stack([frames.frame_of_point().astype(np.float64), frames.positions]),
+        np.column_stack([frame_index.astype(np.float64), traces.positions[frame_index, column]]),
+    ])
+    is_input = np.arange(len(keys)) < frames.n_points
+    # sort input and trace rows together: a copied sample lands next to the input row it equals
+    order = np.lexsort(keys.T[::-1])
+    ordered = keys[order]
+    new_group = np.concatenate([[True], np.any(ordered[1:] != ordered[:-1], axis=1)])
+    group = np.cumsum(new_group) - 1
+    input_of_group = np.full(group[-1] + 1 if len(group) else 0, -1, dtype=np.int64)
+    input_rows = is_input[order]
+    input_of_group[group[input_rows]] = order[input_rows]
+    source = np.full(traces.provenance.shape, -1, dtype=np.int64)
+    found = input_of_group[group[~input_rows]]
+    trace_rows = order[~input_rows] - frames.n_points
+    source[frame_index[trace_rows], column[trace_rows]] = found
+    return source

@@ -1,0 +1,92 @@
+"""``nrusd rope``: the whole chain from a markers layer to repaired traces, unused points and rope curves."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from nrusd.capture.model import Provenance
+from nrusd.usd import TRACES_PATH, UNUSED_PATH, LayerProvenance, check_file, open_stage, read_markers, read_per_trace, read_traces, write_markers_layer
+from nrusd.usd.rope import ROPES_PATH, read_rope_curves
+from test_track import measured_count, swinging_ropes
+
+
+def test_rope_writes_traces_unused_and_curves_that_pass_check(tmp_path, run_cli):
+    frames, truth, ropes = swinging_ropes(30, 4.0, gap_rate=0.3, ghost_rate=10.0, jitter=0.0005)
+    source = tmp_path / "markers.usdc"
+    write_markers_layer(source, frames, LayerProvenance(tool="test"))
+    out = tmp_path / "rope.usdc"
+    code, stdout, stderr = run_cli("rope", source, "-o", out, "-q", "--max-rounds", "2", "--swap-alpha", "0.1",
+                                   "--gap-small-gap", "4", "--rope-width", "0.02")
+    assert code == 0, stderr
+    assert [p for p in check_file(out) if p.severity == "error"] == []
+    for rope in range(len(ropes)):
+        assert f"rope {rope} (4 markers) converged" in stderr
+    stage = open_stage(out)
+    traces = read_traces(stage, TRACES_PATH)
+    unused = read_markers(stage, UNUSED_PATH)
+    assert traces.present.all() and measured_count(traces) + unused.n_points == frames.n_points
+    points, counts = read_rope_curves(stage, ROPES_PATH)
+    assert counts.tolist() == [4, 4, 4] and points.shape == (frames.n_frames, 12, 3)
+    # curve vertices are the repaired rope markers, rope after rope from the anchor
+    rope_of = read_per_trace(stage, TRACES_PATH)["rope"]
+    order = read_per_trace(stage, TRACES_PATH)["orderAlongRope"]
+    columns = np.lexsort((order, rope_of))
+    np.testing.assert_allclose(points, traces.positions[:, columns], atol=1e-5)
+    recorded = stage.GetRootLayer().customLayerData["nrusd"]["parameters"]
+    assert recorded["rope"]["max_rounds"] == 2 and json.loads(recorded["rope"]["swaps"])["alpha"] == 0.1
+    assert json.loads(recorded["rope"]["gaps"])["small_gap"] == 4
+    convergence = json.loads(recorded["convergence"])
+    assert convergence["converged"] == [True, True, True]
+
+
+def test_rope_with_actor_and_user_ropes(tmp_path, run_cli):
+    frames, truth, ropes = swinging_ropes(31, 4.0, gap_rate=0.2, n_actor=6)
+    source = tmp_path / "markers.usdc"
+    write_markers_layer(source, frames, LayerProvenance(tool="test"))
+    rest = truth.positions[0, :12]
+    region = [*(rest.min(0) - 0.05), *(rest.max(0) + 0.05)]
+    out = tmp_path / "rope.usda"
+    code, _, stderr = run_cli("rope", source, "-o", out, "-q", "--rope-region", *region)
+    assert code == 0, stderr
+    assert [p for p in check_file(out) if p.severity == "error"] == []
+    stage = open_stage(out)
+    actor = read_traces(stage, "/Capture/Actor")
+    assert actor.n_markers == 6 and not (read_traces(stage, TRACES_PATH).provenance == Provenance.TEMPORARY).any()
+    # ropes from a file: the ids of a plain track run
+    tracked = tmp_path / "tracked.usda"
+    assert run_cli("track", source, "-o", tracked, "-q")[0] == 0
+    ids = read_traces(open_stage(tracked), TRACES_PATH).ids
+    ropes_file = tmp_path / "ropes.json"
+    ropes_file.write_text(json.dumps({"ropes": [ids[:12].tolist()]}))
+    mine = tmp_path / "mine.usda"
+    code, _, stderr = run_cli("rope", source, "-o", mine, "-q", "--ropes", ropes_file)
+    assert code == 0, stderr
+    assert read_rope_curves(open_stage(mine), ROPES_PATH)[1].tolist() == [12]
+
+
+def test_rope_bad_inputs_give_one_line_and_no_output(tmp_path, run_cli):
+    frames, _, _ = swinging_ropes(32, 2.5)
+    source = tmp_path / "markers.usdc"
+    write_markers_layer(source, frames, LayerProvenance(tool="test"))
+    out = tmp_path / "rope.usda"
+    bad_json = tmp_path / "bad.json"
+    bad_json.write_text("{not json")
+    no_ropes = tmp_path / "none.json"
+    no_ropes.write_text('{"ropes": []}')
+    cases = [
+        ((tmp_path / "nope.usda",), "no such file"),
+        ((source, "--max-rounds", "0"), "max_rounds"),
+        ((source, "--swap-method", "magic"), "swap_method"),
+        ((source, "--swap-alpha", "-1"), "alpha"),
+        ((source, "--ropes", bad_json), "JSON"),
+        ((source, "--ropes", no_ropes), "ropes"),
+        ((source, "--ropes", tmp_path / "absent.json"), "not found"),
+        ((source, "--rope-width", "0"), "rope-width"),
+        ((source, "--rope-ids", "1", "--ropes", no_ropes), "ropes"),
+    ]
+    for args, message in cases:
+        code, _, err = run_cli("rope", *args, "-o", out, "-q")
+        lines = err.strip().splitlines()
+        assert code == 2 and len(lines) == 1 and message in lines[0], (args, err)
+        assert not out.exists()

@@ -1,0 +1,385 @@
+"""Tracking (3.4.1), forward differencing (eq. 3.1-3.2), rope structure (3.4) and actor separation (3.4.5).
+
+Most tests use :func:`swinging_ropes`, a small deterministic scene whose
+truth is known exactly: ropes hanging side by side as close as their own
+marker spacing (a grid at rest, like Fig. 3.4), swinging smoothly after a
+stationary prefix, optionally with occlusion gaps, ghosts, jitter and a
+rigid "actor" moving through the scene.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from nrusd.capture.model import CaptureMeta, LabeledTraces, Provenance, UnlabeledFrames
+from nrusd.errors import CaptureContentError, ParameterError
+from nrusd.track import (
+    RopeSelection,
+    TrackParams,
+    cluster_stationary_prefix,
+    forward_difference_weights,
+    infer_rope_structure,
+    match_source,
+    predict_positions,
+    score_labeling,
+    structure_from_ids,
+    track_markers,
+    track_rope_and_actor,
+)
+from nrusd.track.forward_difference import predict_series
+from nrusd.track.structure import order_along_rope
+
+RATE = 100.0
+
+
+def swinging_ropes(
+    seed: int = 0,
+    seconds: float = 4.0,
+    *,
+    n_ropes: int = 3,
+    n_markers: int = 4,
+    spacing: float = 0.15,
+    rope_gap: float = 0.3,
+    amplitude: float = 0.5,
+    tempo: float = 1.0,
+    gap_rate: float = 0.0,
+    ghost_rate: float = 0.0,
+    jitter: float = 0.0,
+    n_actor: int = 0,
+    stationary_at_end: bool = False,
+):
+    """A capture of swinging ropes (``spacing`` apart along a rope, ``rope_gap`` apart side by side).
+
+    Returns
+    -------
+    frames : UnlabeledFrames
+        Shuffled per frame; ``labels`` = true marker column, -1 for ghosts.
+    truth : LabeledTraces
+        (F, M, 3): rope markers rope after rope from the anchor, then the actor's.
+    ropes : list of (K,) int
+        True rope columns in order from the anchor.
+    """
+    rng = np.random.default_rng(seed)
+    n_frames = int(seconds * RATE)
+    t = np.arange(n_frames) / RATE
+    still = 1.0 if not stationary_at_end else seconds - 1.0
+    # smooth start (or stop) of the motion, so the prefix (or suffix) is truly still
+    ramp = np.clip((t - still) / 0.5, 0, 1) if not stationary_at_end else np.clip((still - t) / 0.5, 0, 1)
+    ramp = ramp * ramp * (3 - 2 * ramp)
+    columns = []
+    for r in range(n_ropes):
+        w1, w2 = tempo * rng.uniform(2.0, 4.0, 2)  # rad/s; accelerations grow with tempo squared
+        p1, p2 = rng.uniform(0, 2 * np.pi, 2)
+        a, b = amplitude * rng.uniform(0.5, 1.0, 2)
+        pieces = []
+        for k in range(n_markers):
+            s = (k + 1) / n_markers
+            theta = ramp * a * s * np.sin(w1 * t + p1 + s)
+            phi = ramp * b * s * np.sin(w2 * t + p2 - s)
+            pieces.append(np.stack([np.sin(theta), -np.cos(theta) * np.cos(phi), np.cos(theta) * np.sin(phi)], -1))
+        chain = np.cumsum(np.stack(pieces, axis=1) * spacing, axis=1) + np.array([r * rope_gap, 2.0, 0.0])
+        columns.append(chain)
+    positions = np.concatenate(columns, axis=1)
+    ropes = [np.arange(r * n_markers, (r + 1) * n_markers) for r in range(n_ropes)]
+    if n_actor:
+        # a rigid body carried past the ropes at 1 m/s, 0.6 m in front of them
+        body = rng.uniform(-0.15, 0.15, (n_actor, 3))
+        centre = np.stack([0.5 * np.sin(0.8 * t * ramp), 1.6 + 0 * t, 0.6 + 0 * t], -1)
+        positions = np.concatenate([positions, centre[:, None, :] + body[None]], axis=1)
+    meta = CaptureMeta(rate=RATE)
+    truth = LabeledTraces.from_positions(positions, meta)
+    observed = positions + rng.normal(0, jitter, positions.shape) if jitter else positions
+    n_total = positions.shape[1]
+    present = np.ones((n_frames, n_total), dtype=bool)
+    moving = slice(int(RATE), n_frames) if not stationary_at_end else slice(0, n_frames - int(RATE))
+    first, last = moving.start, moving.stop
+    for _ in range(rng.poisson(gap_rate * n_total * (last - first) / RATE)):
+        column, start, length = rng.integers(n_total), rng.integers(first, last), rng.integers(1, 25)
+        present[start:min(start + length, last), column] = False
+    lo, hi = positions.reshape(-1, 3).min(0) - 0.2, positions.reshape(-1, 3).max(0) + 0.2
+    chunks, labels = [], []
+    for i in range(n_frames):
+        n_ghosts = rng.poisson(ghost_rate / RATE) if first <= i < last else 0
+        points = np.concatenate([observed[i][present[i]], rng.uniform(lo, hi, (n_ghosts, 3))])
+        label = np.concatenate([np.nonzero(present[i])[0], -np.ones(n_ghosts, dtype=np.int64)])
+        order = rng.permutation(len(points))
+        chunks.append(points[order])
+        labels.append(label[order])
+    built = UnlabeledFrames.from_frames(chunks, meta)
+    frames = UnlabeledFrames(built.positions, built.frame_offsets, meta, labels=np.concatenate(labels))
+    return frames, truth, ropes
+
+
+def measured_count(traces: LabeledTraces) -> int:
+    return int(np.isin(traces.provenance, [Provenance.MEASURED, Provenance.SWAPPED, Provenance.RECOVERED_UNUSED]).sum())
+
+
+# ---------------------------------------------------------------- forward differencing (eq. 3.1-3.2)
+
+
+@pytest.mark.parametrize("order", [1, 2, 3])
+def test_forward_difference_is_exact_for_polynomials_of_degree_below_order(order):
+    t = np.arange(20.0)[:, None]
+    coefficients = np.array([[0.3, -1.0, 2.0], [0.05, 0.2, -0.1], [0.001, 0.002, 0.003]])
+    series = sum(coefficients[d] * t ** d for d in range(order))
+    predicted = predict_series(series, order)
+    np.testing.assert_allclose(predicted[order:], series[order:], atol=1e-9)
+    # one degree more is not followed: the prediction errs
+    steeper = series + 0.01 * t ** order
+    assert np.abs(predict_series(steeper, order)[order:] - steeper[order:]).max() > 1e-3
+
+
+def test_forward_difference_weights_are_the_corrected_binomial_ones():
+    np.testing.assert_array_equal(forward_difference_weights(1), [1.0])
+    np.testing.assert_array_equal(forward_difference_weights(2), [2.0, -1.0])
+    np.testing.assert_array_equal(forward_difference_weights(3), [3.0, -3.0, 1.0])
+    with pytest.raises(ParameterError, match="order"):
+        forward_difference_weights(4)
+
+
+def test_predict_positions_uses_each_traces_own_order():
+    rng = np.random.default_rng(3)
+    history = rng.normal(size=(3, 4, 3))
+    history[2, 0] = np.nan  # beyond trace 0's order: must not leak in
+    predicted = predict_positions(history, np.array([2, 3, 1, 0]))
+    np.testing.assert_allclose(predicted[0], 2 * history[0, 0] - history[1, 0])
+    np.testing.assert_allclose(predicted[1], 3 * history[0, 1] - 3 * history[1, 1] + history[2, 1])
+    np.testing.assert_allclose(predicted[2], history[0, 2])
+    assert np.isnan(predicted[3]).all()
+
+
+# ---------------------------------------------------------------- first round (3.4.1)
+
+
+def test_prefix_clustering_finds_every_marker_and_sends_short_clusters_to_unused():
+    frames, truth, _ = swinging_ropes(1, 2.0)
+    prefix = int(RATE)
+    # a ghost that sits still for 10 frames of the prefix: a cluster below minPoints
+    chunks = [np.concatenate([frames.frame(i), [[5.0, 5.0, 5.0]]]) if i < 10 else frames.frame(i)
+              for i in range(frames.n_frames)]
+    noisy = UnlabeledFrames.from_frames(chunks, frames.meta)
+    clusters = cluster_stationary_prefix(noisy, prefix, np.full(3, 0.02), min_points=25)
+    assert clusters.n_traces == truth.n_markers
+    np.testing.assert_allclose(np.sort(clusters.means, axis=0), np.sort(truth.positions[0], axis=0), atol=1e-9)
+    ghost_points = noisy.frame_offsets[:10] + noisy.counts[:10] - 1
+    assert set(ghost_points) <= set(clusters.unused)
+    # nothing lost: every prefix location is in a kept trace or unused
+    n_in_traces = int((clusters.source >= 0).sum())
+    assert n_in_traces + len(clusters.unused) == noisy.frame_offsets[prefix]
+
+
+def test_prefix_that_is_not_stationary_is_refused():
+    frames, _, _ = swinging_ropes(1, 2.0)
+    moving = UnlabeledFrames(frames.positions + frames.frame_of_point()[:, None] * 0.05, frames.frame_offsets, frames.meta)
+    with pytest.raises(CaptureContentError, match="stationary"):
+        cluster_stationary_prefix(moving, 100, np.full(3, 0.02), min_points=50)
+
+
+# ---------------------------------------------------------------- second round (3.4.1, Fig. 3.3)
+
+
+def test_clean_capture_is_labeled_perfectly_and_ids_are_stable():
+    frames, truth, _ = swinging_ropes(2, 4.0)
+    result = track_markers(frames)
+    scores = score_labeling(result.source, frames.labels)
+    assert scores.accuracy == 1.0 and scores.recall == 1.0
+    assert sorted(scores.marker_of_trace) == list(range(truth.n_markers))
+    # each trace follows one marker: its samples equal that marker's true path
+    np.testing.assert_allclose(result.traces.positions, truth.positions[:, scores.marker_of_trace], atol=1e-12)
+    assert result.unused.n_points == 0
+    again = track_markers(frames)
+    np.testing.assert_array_equal(again.source, result.source)
+
+
+def test_noisy_capture_keeps_every_location_and_labels_accurately():
+    frames, truth, ropes = swinging_ropes(4, 6.0, gap_rate=0.3, ghost_rate=20.0, jitter=0.0005)
+    result = track_markers(frames)
+    used = result.source[result.source >= 0]
+    assert len(np.unique(used)) == len(used), "a location went to two traces"
+    assert len(used) + result.unused.n_points == frames.n_points
+    assert set(used).isdisjoint(result.unused_source)
+    np.testing.assert_array_equal(match_source(result.traces, frames), result.source)
+    scores = score_labeling(result.source, frames.labels)
+    assert scores.accuracy >= 0.999
+    assert scores.recall >= 0.95  # plain 3.4.1 loses some markers after gaps; 3.4.4 adds them back
+    # ghosts are not taken: they end up in the unused data
+    assert (result.unused.labels == -1).sum() >= 0.95 * (frames.labels == -1).sum()
+    assert set(np.unique(result.traces.provenance)) <= {Provenance.MEASURED, Provenance.MISSING}
+
+
+def test_shared_location_stays_with_the_closest_trace():
+    meta = CaptureMeta(rate=RATE)
+    # two still markers 3 cm apart; in the last frame only one location, 1 cm from marker 0
+    still = [np.array([[0.0, 1.0, 0.0], [0.03, 1.0, 0.0]])] * 20
+    frames = UnlabeledFrames.from_frames(still + [np.array([[0.01, 1.0, 0.0]])], meta)
+    result = track_markers(frames, TrackParams(stationary_seconds=0.2, search_radius=0.04))
+    last = result.source[-1]
+    closest = int(np.argmin(np.abs(result.traces.positions[0, :, 0] - 0.01)))
+    assert last[closest] == frames.n_points - 1
+    assert last[1 - closest] == -1
+    assert result.traces.provenance[-1, 1 - closest] == Provenance.MISSING
+
+
+def test_structure_steered_tracking_keeps_accuracy_and_bridging_adds_recall():
+    frames, _, _ = swinging_ropes(5, 6.0, gap_rate=0.6, ghost_rate=5.0, jitter=0.0005, amplitude=0.8, tempo=2.0)
+    plain = track_markers(frames)
+    structure = infer_rope_structure(plain.traces, plain.stationary_frames, TrackParams())
+    plain_scores = score_labeling(plain.source, frames.labels)
+    gated = score_labeling(track_markers(frames, structure=structure).source, frames.labels)
+    bridged = score_labeling(track_markers(frames, TrackParams(bridge_gaps=True), structure=structure).source,
+                             frames.labels)
+    assert gated.accuracy >= max(plain_scores.accuracy, 0.999)
+    assert bridged.recall > plain_scores.recall and bridged.accuracy >= 0.999
+
+
+def test_reverse_time_tracks_a_session_that_comes_to_rest():
+    frames, _, _ = swinging_ropes(6, 4.0, stationary_at_end=True, gap_rate=0.2)
+    result = track_markers(frames, reverse=True)
+    assert result.reverse and result.stationary_slice == slice(frames.n_frames - 100, frames.n_frames)
+    scores = score_labeling(result.source, frames.labels)
+    assert scores.accuracy >= 0.999 and scores.recall >= 0.97
+    # results are in forward time: a trace sample at frame i is a location of frame i
+    frame_of = frames.frame_of_point()
+    rows, cols = np.nonzero(result.source >= 0)
+    np.testing.assert_array_equal(frame_of[result.source[rows, cols]], rows)
+    forward = score_labeling(track_markers(frames).source, frames.labels)
+    assert forward.recall < scores.recall
+
+
+def test_bad_parameters_and_empty_captures_are_refused():
+    for bad in ({"gamma": (0.02, 0.02)}, {"order": 4}, {"search_radius": -1.0}, {"assignment": "greedy"},
+                {"stationary_seconds": 0.0}, {"hang_weight": 0.0}):
+        with pytest.raises(ParameterError, match=next(iter(bad))):
+            TrackParams(**bad)
+    meta = CaptureMeta(rate=RATE)
+    empty = UnlabeledFrames(np.zeros((0, 3)), np.zeros(11, dtype=np.int64), meta)
+    with pytest.raises(CaptureContentError, match="no marker"):
+        track_markers(empty)
+
+
+def test_optimal_assignment_is_as_accurate_on_noisy_data():
+    frames, _, _ = swinging_ropes(7, 4.0, gap_rate=0.3, ghost_rate=20.0, jitter=0.0005)
+    scores = score_labeling(track_markers(frames, TrackParams(assignment="optimal")).source, frames.labels)
+    assert scores.accuracy >= 0.999 and scores.recall >= 0.97
+
+
+# ---------------------------------------------------------------- rope structure (3.4)
+
+
+@pytest.mark.parametrize("spacing, params", [(0.2, TrackParams()), (0.12, TrackParams(n_ropes=4))])
+def test_structure_separates_ropes_hanging_as_close_as_their_markers(spacing, params):
+    frames, truth, ropes = swinging_ropes(8, 3.0, n_ropes=4, n_markers=5, spacing=spacing, rope_gap=spacing)
+    result = track_markers(frames)
+    structure = infer_rope_structure(result.traces, result.stationary_frames, params)
+    marker_of = score_labeling(result.source, frames.labels).marker_of_trace
+    found = sorted(tuple(marker_of[r]) for r in structure.ropes)
+    assert found == sorted(tuple(r) for r in ropes)  # right ropes, ordered from the anchor
+    for lengths in structure.rest_lengths:
+        np.testing.assert_allclose(lengths, spacing, atol=1e-9)
+    # isotropic grouping cannot tell this grid apart
+    isotropic = infer_rope_structure(result.traces, result.stationary_frames,
+                                     dataclasses.replace(params, hang_weight=1.0))
+    assert sorted(tuple(marker_of[r]) for r in isotropic.ropes) != found
+
+
+def test_order_along_a_curled_rope_follows_the_rope_not_height():
+    angle = np.linspace(0, 1.5 * np.pi, 9)  # a rope lying in a three-quarter circle, anchored high
+    rest = np.stack([np.cos(angle), 1.0 + np.sin(angle) * 0.3 + 0.5 * (angle == 0), np.sin(angle)], axis=1)
+    shuffled = np.random.default_rng(0).permutation(9)
+    order = order_along_rope(rest[shuffled])
+    np.testing.assert_array_equal(shuffled[order], np.arange(9))
+
+
+def test_structure_from_user_ids_checks_the_ids():
+    frames, _, _ = swinging_ropes(9, 2.0)
+    result = track_markers(frames)
+    ids = result.traces.ids
+    structure = structure_from_ids(result.traces, [list(ids[:4]), list(ids[4:])], result.stationary_frames,
+                                   rest_lengths=None)
+    assert structure.n_ropes == 2 and len(structure.rest_lengths[1]) == len(ids) - 5
+    with pytest.raises(ParameterError, match="not in the traces"):
+        structure_from_ids(result.traces, [[999]], result.stationary_frames)
+
+
+# ---------------------------------------------------------------- actor separation (3.4.5)
+
+
+def test_actor_markers_come_out_as_their_own_traces_and_ropes_get_temporary_markers():
+    frames, truth, ropes = swinging_ropes(10, 5.0, n_actor=8, gap_rate=0.3, ghost_rate=10.0, jitter=0.0005)
+    n_rope = sum(len(r) for r in ropes)
+    rope_rest = truth.positions[0, :n_rope]
+    region = tuple(rope_rest.min(0) - 0.05) + tuple(rope_rest.max(0) + 0.05)
+    separated = track_rope_and_actor(frames, TrackParams(), RopeSelection(region=region))
+    rope_marker = score_labeling(separated.rope.source, frames.labels).marker_of_trace
+    actor_marker = score_labeling(separated.actor.source, frames.labels).marker_of_trace
+    assert sorted(rope_marker) == list(range(n_rope))
+    assert sorted(actor_marker) == list(range(n_rope, truth.n_markers))
+    assert set(separated.rope.traces.ids).isdisjoint(separated.actor.traces.ids)
+    # rope traces never have a gap after the prefix: temporary markers instead
+    after = separated.rope.traces.provenance[100:]
+    assert (after == Provenance.TEMPORARY).any() and not (after == Provenance.MISSING).any()
+    assert not (separated.actor.traces.provenance == Provenance.TEMPORARY).any()
+    # nothing lost: rope + actor + unused = every location
+    n_taken = int((separated.rope.source >= 0).sum() + (separated.actor.source >= 0).sum())
+    assert n_taken + separated.rope.unused.n_points == frames.n_points
+    for part in (separated.rope, separated.actor):
+        assert score_labeling(part.source, frames.labels).accuracy >= 0.99
+    combined, structure = separated.combined_traces()
+    assert combined.n_markers == truth.n_markers and structure.n_ropes == len(ropes)
+
+
+def test_rope_selection_is_validated():
+    with pytest.raises(ParameterError, match="ids or a region"):
+        RopeSelection()
+    with pytest.raises(ParameterError, match="min"):
+        RopeSelection(region=(1, 1, 1, 0, 0, 0))
+    frames, _, _ = swinging_ropes(11, 2.0)
+    with pytest.raises(ParameterError, match="not prefix traces"):
+        track_rope_and_actor(frames, TrackParams(), RopeSelection(ids=(500,)))
+
+
+# ---------------------------------------------------------------- real rope motion
+
+
+def real_rope_capture(path, seed: int = 0):
+    """A real recording made unlabeled: 1 s stationary prefix, shuffled, gaps, ghosts, 0.5 mm jitter."""
+    rng = np.random.default_rng(seed)
+    positions = np.load(path, allow_pickle=False)["positions"]
+    positions = np.concatenate([np.repeat(positions[:1], int(RATE), axis=0), positions])
+    observed = positions + rng.normal(0, 0.0005, positions.shape)
+    n_frames, n_markers = positions.shape[:2]
+    present = np.ones((n_frames, n_markers), dtype=bool)
+    for _ in range(20):
+        column, start = rng.integers(n_markers), rng.integers(int(RATE), n_frames)
+        present[start:start + rng.integers(1, 15), column] = False
+    lo, hi = positions.reshape(-1, 3).min(0), positions.reshape(-1, 3).max(0)
+    chunks, labels = [], []
+    for i in range(n_frames):
+        n_ghosts = rng.poisson(0.05) if i >= RATE else 0
+        points = np.concatenate([observed[i][present[i]], rng.uniform(lo, hi, (n_ghosts, 3))])
+        label = np.concatenate([np.nonzero(present[i])[0], -np.ones(n_ghosts, dtype=np.int64)])
+        order = rng.permutation(len(points))
+        chunks.append(points[order])
+        labels.append(label[order])
+    meta = CaptureMeta(rate=RATE)
+    built = UnlabeledFrames.from_frames(chunks, meta)
+    return UnlabeledFrames(built.positions, built.frame_offsets, meta, labels=np.concatenate(labels))
+
+
+def test_real_ropes_are_labeled_accurately(shared_data):
+    from nrusd.repair.gaps import GapParams
+    from nrusd.track.pipeline import RopeParams, reconstruct_ropes
+
+    files = sorted((shared_data / "deform-rope").glob("DLO*/eval/*.npz"))
+    assert files
+    params = RopeParams(gaps=GapParams(method="midpoint"))  # labeling does not depend on the filler; this one is fast
+    for path in files:
+        frames = real_rope_capture(path)
+        result = reconstruct_ropes(frames, params)
+        n_markers = np.load(path)["positions"].shape[1]
+        name = f"{path.parent.parent.name}/{path.name}"
+        assert [len(r) for r in result.structure.ropes] == [n_markers], name
+        labeling = result.report["labeling"]
+        assert labeling["accuracy"] >= 0.99 and labeling["recall"] >= 0.95, (name, labeling)

@@ -1,0 +1,94 @@
+"""The whole rope chain (3.4, Fig. 3.2): tracking, repair rounds, convergence, reverse time, actor scenes."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from nrusd.capture.model import Provenance
+from nrusd.errors import ParameterError
+from nrusd.track import RopeSelection, TrackParams, score_labeling, track_markers
+from nrusd.track.pipeline import KEPT_CODES, RopeParams, reconstruct_ropes
+from test_track import measured_count, swinging_ropes
+
+
+def rope_region(truth, n_rope_markers):
+    rest = truth.positions[0, :n_rope_markers]
+    return tuple(rest.min(0) - 0.05) + tuple(rest.max(0) + 0.05)
+
+
+def test_chain_fills_every_rope_sample_and_keeps_every_location():
+    frames, truth, ropes = swinging_ropes(12, 6.0, gap_rate=0.4, ghost_rate=10.0, jitter=0.0005)
+    result = reconstruct_ropes(frames)
+    assert result.structure.n_ropes == len(ropes)
+    assert result.traces.present.all(), "a rope sample is left unfilled"
+    assert measured_count(result.traces) + result.unused.n_points == frames.n_points
+    synthesized = ~np.isin(result.traces.provenance, KEPT_CODES)
+    assert synthesized.any() and set(np.unique(result.traces.provenance[synthesized])) <= Provenance.synthesized()
+    labeling = result.report["labeling"]
+    assert labeling["accuracy"] >= 0.999 and labeling["recall"] >= 0.99
+    assert result.converged.all() and result.report["converged"] == [True] * len(ropes)
+    # filled samples lie near the truth (the gap filler's quality is the repair tests' business)
+    marker_of = score_labeling(track_markers(frames).source, frames.labels).marker_of_trace
+    error = np.linalg.norm(result.traces.positions - truth.positions[:, marker_of], axis=2)
+    assert np.median(error[synthesized]) < 0.03
+
+
+def test_strict_thresholds_report_non_convergence_per_rope():
+    frames, _, ropes = swinging_ropes(14, 4.0, gap_rate=0.5)
+    params = RopeParams(max_gap_share=0.0, max_rounds=3)
+    result = reconstruct_ropes(frames, params)
+    assert not result.converged.any()
+    per_round = result.report["per_round"]
+    assert 1 <= result.rounds == len(per_round) <= 3
+    assert all(len(entry["ropes"]) == len(ropes) and not any(r["converged"] for r in entry["ropes"])
+               for entry in per_round)
+
+
+def test_chain_in_reverse_time_and_with_user_ropes():
+    frames, truth, ropes = swinging_ropes(15, 4.0, stationary_at_end=True, gap_rate=0.3)
+    result = reconstruct_ropes(frames, reverse=True)
+    assert result.report["reverse"] and result.report["labeling"]["accuracy"] >= 0.999
+    assert result.traces.present.all()
+    ids = track_markers(frames, reverse=True).traces.ids
+    user = {"ropes": [list(ids[:6]), list(ids[6:])]}
+    mine = reconstruct_ropes(frames, reverse=True, user_ropes=user)
+    assert [len(r) for r in mine.structure.ropes] == [6, len(ids) - 6]
+    with pytest.raises(ParameterError, match="not both"):
+        reconstruct_ropes(frames, user_ropes=user, rope_selection=RopeSelection(ids=(0,)))
+
+
+def test_actor_scene_gives_rope_and_actor_traces_apart():
+    frames, truth, ropes = swinging_ropes(13, 5.0, n_actor=8, gap_rate=0.3, ghost_rate=10.0, jitter=0.0005)
+    n_rope = sum(len(r) for r in ropes)
+    result = reconstruct_ropes(frames, rope_selection=RopeSelection(region=rope_region(truth, n_rope)))
+    assert result.traces.n_markers == n_rope and result.actor_traces.n_markers == truth.n_markers - n_rope
+    assert set(result.traces.ids).isdisjoint(result.actor_traces.ids)
+    # temporary markers only steered the segmentation: none is left in the repaired rope
+    assert not (result.traces.provenance == Provenance.TEMPORARY).any()
+    n_actor = int((result.actor_traces.provenance == Provenance.MEASURED).sum())
+    assert measured_count(result.traces) + n_actor + result.unused.n_points == frames.n_points
+    assert result.report["labeling"]["accuracy"] >= 0.99
+
+
+def test_rope_params_are_validated():
+    with pytest.raises(ParameterError, match="swap_method"):
+        RopeParams(swap_method="guess")
+    with pytest.raises(ParameterError, match="max_rounds"):
+        RopeParams(max_rounds=0)
+    with pytest.raises(ParameterError, match="track"):
+        RopeParams(track=None)
+
+
+def test_simulated_dangling_ropes_struck_by_a_stick():
+    from nrusd.capture.rigs import make_scene
+
+    scene = make_scene("dangling-ropes", seed=1, duration=3.0)
+    params = RopeParams(track=TrackParams(stationary_seconds=scene.stationary_frames / scene.rate))
+    result = reconstruct_ropes(scene.frames, params)
+    truth_ropes = sorted(tuple(r) for r in scene.structure.ropes)
+    marker_of = score_labeling(track_markers(scene.frames, params.track).source, scene.frames.labels).marker_of_trace
+    assert sorted(tuple(marker_of[r]) for r in result.structure.ropes) == truth_ropes
+    # issue 3 targets 99.9 %; on this rig the stick throws rope tips into the next rope (3.6's
+    # failure case): the chain reaches 99.5-99.9 % depending on the strikes, see tools/bench_track.py
+    assert result.report["labeling"]["accuracy"] >= 0.99
+    assert result.report["labeling_tracker"]["accuracy"] >= 0.99

@@ -1,0 +1,162 @@
+"""Speed and accuracy of the rope tracker and the whole rope chain (issue 3 targets).
+
+Speed (default): a 60 s, 100 Hz scene of five ropes x five markers, a
+30-marker actor and ghosts (the generator of tests/test_track.py) is
+labeled and repaired by ``reconstruct_ropes``; the same run times a bare
+per-frame baseline (cKDTree of the frame + linear_sum_assignment between
+the previous frame's labels and the frame's points) and reports frames/s
+and the ratio. ``chain_midpoint`` is the chain with the printed
+midpoint-displacement gap filler (``--gap-method midpoint``) instead of the
+default constrained one. Single core: run with OMP_NUM_THREADS=1.
+
+``--accuracy``: labeling accuracy on the rigs' scenes and on the real
+ropes of ../shared/data/deform-rope (made unlabeled as in the tests).
+
+``--failure``: how forward differencing fails with growing accelerations
+(3.6): accuracy and recall against the 99th-percentile acceleration.
+
+    OMP_NUM_THREADS=1 python tools/bench_track.py
+    python tools/bench_track.py --accuracy
+    python tools/bench_track.py --failure
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+from scipy.spatial import cKDTree
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO / "tests"))
+
+from test_track import real_rope_capture, swinging_ropes  # noqa: E402
+
+from nrusd.repair.gaps import GapParams  # noqa: E402
+from nrusd.capture.model import UnlabeledFrames  # noqa: E402
+from nrusd.track import RopeSelection, TrackParams, match_source, score_labeling, track_markers  # noqa: E402
+from nrusd.track.pipeline import RopeParams, reconstruct_ropes  # noqa: E402
+
+
+def baseline_labeling(frames, n_prefix: int, radius: float) -> np.ndarray:
+    """(F, M) source: last position of each label matched to the frame's points by Hungarian assignment."""
+    first = frames.frame(0)
+    last = first.copy()
+    source = np.full((frames.n_frames, len(first)), -1, dtype=np.int64)
+    source[0] = np.arange(len(first))
+    for i in range(1, frames.n_frames):
+        points = frames.frame(i)
+        if not len(points):
+            continue
+        tree = cKDTree(points)
+        k = min(4, len(points))
+        distance, nearest = tree.query(last, k=k, distance_upper_bound=radius)
+        distance, nearest = distance.reshape(len(last), k), nearest.reshape(len(last), k)
+        cost = np.full((len(last), len(points)), 1e3)
+        rows = np.repeat(np.arange(len(last)), k)
+        ok = nearest.ravel() < len(points)
+        cost[rows[ok], nearest.ravel()[ok]] = distance.ravel()[ok]
+        r, c = linear_sum_assignment(cost)
+        good = cost[r, c] < radius
+        source[i, r[good]] = frames.frame_offsets[i] + c[good]
+        last[r[good]] = points[c[good]]
+    return source
+
+
+def bench_speed(seconds: float, repeats: int) -> None:
+    frames, truth, ropes = swinging_ropes(0, seconds, n_ropes=5, n_markers=5, spacing=0.15, rope_gap=0.3,
+                                          n_actor=30, gap_rate=0.2, ghost_rate=10.0, jitter=0.0005)
+    n_rope = sum(len(r) for r in ropes)
+    rest = truth.positions[0, :n_rope]
+    selection = RopeSelection(region=tuple(rest.min(0) - 0.05) + tuple(rest.max(0) + 0.05))
+    labels = frames.labels
+    # time labeling and repair only: without labels the chain skips its own scoring
+    frames = UnlabeledFrames(frames.positions, frames.frame_offsets, frames.meta)
+    print(f"scene: {frames.n_frames} frames, {truth.n_markers} markers ({n_rope} rope, {truth.n_markers - n_rope} actor), "
+          f"{int((labels < 0).sum())} ghost locations")
+    timings = {"baseline": [], "track": [], "chain": [], "chain_midpoint": []}
+    midpoint = RopeParams(gaps=GapParams(method="midpoint"))
+    for _ in range(repeats):
+        start = time.perf_counter()
+        base = baseline_labeling(frames, 100, 0.04)
+        timings["baseline"].append(time.perf_counter() - start)
+        start = time.perf_counter()
+        plain = track_markers(frames)
+        timings["track"].append(time.perf_counter() - start)
+        start = time.perf_counter()
+        chain = reconstruct_ropes(frames, rope_selection=selection)
+        timings["chain"].append(time.perf_counter() - start)
+        start = time.perf_counter()
+        reconstruct_ropes(frames, midpoint, rope_selection=selection)
+        timings["chain_midpoint"].append(time.perf_counter() - start)
+    best = {name: min(values) for name, values in timings.items()}
+    for name, seconds_taken in best.items():
+        print(f"{name:14s} {frames.n_frames / seconds_taken:8.0f} frames/s  ({seconds_taken:.2f} s, "
+              f"{seconds_taken / best['baseline']:.2f} x baseline)")
+    chain_source = match_source(chain.traces, frames)
+    for name, source in (("baseline", base), ("track", plain.source), ("chain (rope)", chain_source)):
+        scores = score_labeling(source, labels)
+        print(f"{name:14s} accuracy {scores.accuracy:.5f} recall {scores.recall:.4f}")
+    print(f"chain rounds {chain.rounds}, converged {chain.report['converged']}")
+
+
+def bench_accuracy(duration: float) -> None:
+    from nrusd.capture.rigs import make_scene
+
+    for name, reverse in (("dangling-ropes", False), ("jump-rope", False), ("dropping-rope", False)):
+        scene = make_scene(name, seed=1, duration=duration)
+        selection = None
+        if (scene.rope_of_trace < 0).any():
+            rest = scene.truth.positions[0][scene.rope_of_trace >= 0]
+            selection = RopeSelection(region=tuple(rest.min(0) - 0.05) + tuple(rest.max(0) + 0.05))
+        for order in (2, 3):
+            params = RopeParams(track=TrackParams(stationary_seconds=scene.stationary_frames / scene.rate, order=order))
+            result = reconstruct_ropes(scene.frames, params, rope_selection=selection, reverse=reverse)
+            tracker, chain = result.report["labeling_tracker"], result.report["labeling"]
+            print(f"{name:15s} {duration:4.0f} s order {order}: tracker accuracy {tracker['accuracy']:.5f}, "
+                  f"chain accuracy {chain['accuracy']:.5f} recall {chain['recall']:.4f}, converged {result.report['converged']}")
+    files = sorted((REPO.parent / "shared" / "data" / "deform-rope").glob("DLO*/eval/*.npz"))
+    for path in files:
+        frames = real_rope_capture(path)
+        plain = score_labeling(track_markers(frames).source, frames.labels)
+        chain = reconstruct_ropes(frames, RopeParams(gaps=GapParams(method="midpoint"))).report["labeling"]
+        print(f"real {path.parent.parent.name}/{path.name:7s}: plain tracker accuracy {plain.accuracy:.5f} "
+              f"recall {plain.recall:.4f}; chain accuracy {chain['accuracy']:.5f} recall {chain['recall']:.4f}")
+
+
+def bench_failure() -> None:
+    """Accuracy as the swing gets faster (3.6: forward differencing fails at large accelerations)."""
+    print("tempo  p99 speed m/s  p99 accel m/s^2  tracker accuracy  recall  chain accuracy  recall")
+    for tempo in (1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0):
+        frames, truth, _ = swinging_ropes(3, 6.0, n_ropes=5, n_markers=5, spacing=0.15, rope_gap=0.3, amplitude=0.8,
+                                          tempo=tempo, gap_rate=0.2, ghost_rate=5.0, jitter=0.0005)
+        speed = np.linalg.norm(np.diff(truth.positions, axis=0), axis=2) * truth.rate
+        acceleration = np.linalg.norm(np.diff(truth.positions, 2, axis=0), axis=2) * truth.rate ** 2
+        scores = score_labeling(track_markers(frames).source, frames.labels)
+        chain = reconstruct_ropes(frames, RopeParams(gaps=GapParams(method="midpoint"))).report["labeling"]
+        print(f"{tempo:5.1f}  {np.percentile(speed, 99):13.2f}  {np.percentile(acceleration, 99):15.1f}  "
+              f"{scores.accuracy:16.5f}  {scores.recall:.4f}  {chain['accuracy']:14.5f}  {chain['recall']:.4f}")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--seconds", type=float, default=60.0, help="scene length for the speed run")
+    parser.add_argument("--repeats", type=int, default=2, help="timing repeats (the best counts)")
+    parser.add_argument("--accuracy", action="store_true", help="accuracy on rigs scenes and real ropes")
+    parser.add_argument("--duration", type=float, default=10.0, help="rigs scene length for --accuracy")
+    parser.add_argument("--failure", action="store_true", help="accuracy against acceleration")
+    args = parser.parse_args()
+    if args.accuracy:
+        bench_accuracy(args.duration)
+    elif args.failure:
+        bench_failure()
+    else:
+        bench_speed(args.seconds, args.repeats)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
