@@ -88,3 +88,20 @@ def test_bad_parameters():
         LeafMotionParams(amplitude_range=(1.5, 0.5))
     with pytest.raises(ParameterError, match="branch_coupling"):
         LeafMotionParams(branch_coupling=2.0)
+
+
+def test_collinear_leaves_of_the_rig_give_the_swing_of_their_axis():
+    from nrusd.capture.rigs import ArtifactParams, make_scene
+    from nrusd.capture.rigs.tree_scenes import MARKER_KINDS
+
+    scene = make_scene("tree-leaves", 1, duration=6.0, artifacts=ArtifactParams.none())
+    leaf = np.nonzero(scene.marker_kind == MARKER_KINDS.index("leaf"))[0]
+    markers = scene.truth.positions[:, leaf].reshape(scene.n_frames, -1, 3, 3)  # stem, mid, end per leaf
+    library = captured_leaf_motion(markers, rest_frames=slice(0, scene.stationary_frames))
+    axis = markers[:, :, 2] - markers[:, :, 0]
+    rest_axis = axis[: scene.stationary_frames].mean(axis=0)
+    turned = Rotation.from_rotvec(library.rotations.reshape(-1, 3)).apply(
+        np.broadcast_to(rest_axis, axis.shape).reshape(-1, 3)).reshape(axis.shape)
+    cosine = np.sum(turned * axis, axis=-1) / np.linalg.norm(turned, axis=-1) / np.linalg.norm(axis, axis=-1)
+    assert cosine.min() > 0.9999  # the recovered rotation carries each leaf axis onto its captured direction
+    assert np.linalg.norm(library.rotations[scene.stationary_frames:], axis=-1).max() > np.radians(1)  # leaves move

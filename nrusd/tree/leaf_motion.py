@@ -91,6 +91,20 @@ def leaf_frames(leaf_markers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.stack([x, y, z], axis=-1), stem
 
 
+def _unit(vectors: np.ndarray) -> np.ndarray:
+    return vectors / np.maximum(np.linalg.norm(vectors, axis=-1, keepdims=True), 1e-12)
+
+
+def _shortest_arc(rest: np.ndarray, moved: np.ndarray) -> np.ndarray:
+    """Rotation vectors (..., 3) of the smallest rotations taking unit ``rest`` onto unit ``moved``."""
+    axis = np.cross(rest, moved)
+    angle = np.arctan2(np.linalg.norm(axis, axis=-1), np.sum(rest * moved, axis=-1))
+    return _unit(axis) * angle[..., None]
+
+
+PLANAR_SHARE = 0.05  # the middle marker must be this share of the leaf length off the stem-end axis to fix a twist
+
+
 def captured_leaf_motion(leaf_markers: np.ndarray, rest_frames: slice | np.ndarray = slice(0, 1)) -> LeafMotion:
     """The library: motion of captured leaves relative to their rest pose.
 
@@ -100,16 +114,29 @@ def captured_leaf_motion(leaf_markers: np.ndarray, rest_frames: slice | np.ndarr
         Stem, middle, end markers of L captured leaves, complete (fill gaps first).
     rest_frames : slice or (F,) bool
         Frames averaged into the rest pose (the stationary prefix).
+
+    The three markers of 2.3 run along the leaf. Where the middle marker sits
+    off the stem-end axis at rest (a curved or tilted leaf), the full rigid
+    rotation is recovered; where they are (nearly) collinear the twist about
+    the axis cannot be seen, and the rotation is the swing of the axis alone.
     """
     leaf_markers = np.asarray(leaf_markers, dtype=np.float64)
     require(leaf_markers.ndim == 4 and leaf_markers.shape[2:] == (3, 3), CaptureContentError,
             f"leaf markers must have shape (F, L, 3, 3), got {leaf_markers.shape}")
     require(bool(np.isfinite(leaf_markers).all()), CaptureContentError, "leaf markers contain gaps; fill them first")
-    rotations, origins = leaf_frames(leaf_markers)
-    rest_rotation, rest_origin = leaf_frames(leaf_markers[rest_frames].mean(axis=0))
-    relative = rotations @ np.swapaxes(rest_rotation, -1, -2)[None]  # R_t R_rest^T, world axes
-    rotvec = Rotation.from_matrix(relative.reshape(-1, 3, 3)).as_rotvec().reshape(origins.shape)
-    return LeafMotion(rotations=rotvec, offsets=origins - rest_origin[None])
+    rest = leaf_markers[rest_frames].mean(axis=0)  # (L, 3, 3)
+    axis_rest = rest[:, 2] - rest[:, 0]
+    length = np.linalg.norm(axis_rest, axis=-1)
+    require(bool(np.all(length > 1e-6)), CaptureContentError, "a leaf's stem and end markers coincide")
+    off_axis = np.linalg.norm(np.cross(_unit(axis_rest), rest[:, 1] - rest[:, 0]), axis=-1)
+    planar = off_axis > PLANAR_SHARE * length
+    rotvec = _shortest_arc(_unit(axis_rest)[None], _unit(leaf_markers[:, :, 2] - leaf_markers[:, :, 0]))
+    if planar.any():
+        rotations, _ = leaf_frames(leaf_markers[:, planar])
+        rest_rotation, _ = leaf_frames(rest[planar])
+        relative = rotations @ np.swapaxes(rest_rotation, -1, -2)[None]  # R_t R_rest^T, world axes
+        rotvec[:, planar] = Rotation.from_matrix(relative.reshape(-1, 3, 3)).as_rotvec().reshape(-1, int(planar.sum()), 3)
+    return LeafMotion(rotations=rotvec, offsets=leaf_markers[:, :, 0] - rest[None, :, 0])
 
 
 def synthesize_leaf_motion(
