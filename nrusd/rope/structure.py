@@ -64,3 +64,51 @@ class RopeStructure:
         """Rest lengths from ``rest_positions (M, 3)``, e.g. stationary-prefix means (3.4.2, m-bar)."""
         lengths = [np.linalg.norm(np.diff(rest_positions[np.asarray(r)], axis=0), axis=1) for r in ropes]
         return cls(ropes=tuple(ropes), rest_lengths=tuple(lengths))
+
+
+# Per-trace arrays of a traces layer (``nrusd:trace:<name>``, see nrusd.usd.points): the rope index
+# and order along the rope as 'nrusd track' writes them, plus the rest length to the next marker.
+PER_TRACE_ROPE = "rope"
+PER_TRACE_ORDER = "orderAlongRope"
+PER_TRACE_REST = "restLengthToNext"
+
+
+def structure_to_per_trace(structure: RopeStructure, n_markers: int) -> dict[str, np.ndarray]:
+    """(M,) arrays ``rope`` (-1 off the ropes), ``orderAlongRope`` (-1 off) and ``restLengthToNext`` (m, 0 at a rope's end)."""
+    order = np.full(n_markers, -1, dtype=np.int64)
+    rest = np.zeros(n_markers, dtype=np.float64)
+    for rope, lengths in zip(structure.ropes, structure.rest_lengths):
+        order[rope] = np.arange(len(rope))
+        rest[rope[:-1]] = lengths
+    return {PER_TRACE_ROPE: structure.rope_of_trace(n_markers), PER_TRACE_ORDER: order, PER_TRACE_REST: rest}
+
+
+def structure_from_per_trace(per_trace: dict[str, np.ndarray], positions: np.ndarray | None = None) -> RopeStructure:
+    """The RopeStructure stored in a traces layer's per-trace arrays.
+
+    Rest lengths come from ``restLengthToNext`` when stored; otherwise they
+    are the median length of each segment over the frames where both
+    markers have a sample in ``positions (F, M, 3)`` (robust to the rare
+    swapped or stretched frame).
+    """
+    require(PER_TRACE_ROPE in per_trace and PER_TRACE_ORDER in per_trace, ParameterError,
+            f"the traces carry no rope structure (per-trace arrays {PER_TRACE_ROPE!r} and {PER_TRACE_ORDER!r})")
+    rope_of = np.asarray(per_trace[PER_TRACE_ROPE], dtype=np.int64)
+    order = np.asarray(per_trace[PER_TRACE_ORDER], dtype=np.int64)
+    stored = per_trace.get(PER_TRACE_REST)
+    ropes, lengths = [], []
+    for index in np.unique(rope_of[rope_of >= 0]):
+        members = np.nonzero(rope_of == index)[0]
+        rope = members[np.argsort(order[members], kind="stable")]
+        if stored is not None and np.all(np.asarray(stored)[rope[:-1]] > 0):
+            rest = np.asarray(stored, dtype=np.float64)[rope[:-1]]
+        else:
+            require(positions is not None, ParameterError, "rest lengths are not stored; positions are needed to estimate them")
+            segment = np.linalg.norm(positions[:, rope[1:]] - positions[:, rope[:-1]], axis=-1)
+            seen = np.isfinite(segment).any(axis=0)
+            require(bool(seen.all()), ParameterError,
+                    f"rope {index}: a segment never has both markers present, so its rest length is unknown")
+            rest = np.nanmedian(segment, axis=0)
+        ropes.append(rope)
+        lengths.append(rest)
+    return RopeStructure(ropes=tuple(ropes), rest_lengths=tuple(lengths))

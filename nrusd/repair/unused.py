@@ -1,0 +1,120 @@
+"""Add unused data back into gaps (3.4.4, eq. 3.9).
+
+A provisional location no trace took may still be a marker. Each gap is
+worked on from its ends, where a sample exists in the neighbouring previous
+or next frame: the unused location nearest that sample (eq. 3.9) fills the
+gap frame if it is within ``max_distance`` and puts no rope segment of the
+trace over the stretch limit (eq. 3.4). A location goes to the gap end it is
+nearest to, each location once. Rounds repeat until nothing more is added;
+the locations used leave the unused set and get ``Provenance.RECOVERED_UNUSED``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from nrusd.capture.model import LabeledTraces, Provenance, UnlabeledFrames
+from nrusd.errors import CaptureContentError, ParameterError, require
+from nrusd.repair.stretch import check_alpha, segments_of_traces
+from nrusd.rope.structure import RopeStructure
+
+
+@dataclass(frozen=True)
+class UnusedParams:
+    """Parameters of adding unused data (3.4.4)."""
+
+    alpha: float = field(default=0.12, metadata={"help": "stretch tolerance of eq. 3.4 for an added location"})  # eq. 3.4, [0.1, 0.15]
+    max_distance: float = field(default=0.03, metadata={"help": "metres: farthest an unused location may be from the trace's sample in the neighbouring frame"})  # eq. 3.9 takes the nearest; bounded so a far ghost is not taken
+    max_rounds: int = field(default=10000, metadata={"help": "most passes over the gap ends"})  # 3.4.4 "until no more unused data is added"
+
+    def __post_init__(self) -> None:
+        check_alpha(self.alpha)
+        require(np.isfinite(self.max_distance) and self.max_distance > 0, ParameterError,
+                f"max_distance must be a positive distance in metres, got {self.max_distance!r}")
+        require(isinstance(self.max_rounds, int) and self.max_rounds >= 1, ParameterError,
+                f"max_rounds must be a whole number >= 1, got {self.max_rounds!r}")
+
+
+def _gap_ends(present: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(frames, columns, reference frames) of missing samples next to a present one (both ends of every gap)."""
+    left = ~present[1:] & present[:-1]  # missing at f, present at f - 1
+    right = ~present[:-1] & present[1:]  # missing at f, present at f + 1
+    f_left, c_left = np.nonzero(left)
+    f_right, c_right = np.nonzero(right)
+    return (np.concatenate([f_left + 1, f_right]), np.concatenate([c_left, c_right]),
+            np.concatenate([f_left, f_right + 1]))
+
+
+def add_unused(
+    traces: LabeledTraces,
+    unused: UnlabeledFrames | None,
+    structure: RopeStructure,
+    params: UnusedParams = UnusedParams(),
+) -> tuple[LabeledTraces, UnlabeledFrames | None]:
+    """Fill gap samples from unused provisional locations (3.4.4, eq. 3.9).
+
+    Parameters
+    ----------
+    traces : LabeledTraces
+        ``(F, M, 3)`` metres with NaN gaps.
+    unused : UnlabeledFrames or None
+        Locations no trace took, over the same ``F`` frames.
+    structure : RopeStructure
+        For the stretch check; traces on no rope get no check.
+    params : UnusedParams
+
+    Returns
+    -------
+    (LabeledTraces, UnlabeledFrames or None)
+        Traces with recovered samples (``RECOVERED_UNUSED``) and the locations still unused.
+    """
+    if unused is None or unused.n_points == 0:
+        return traces, unused
+    require(unused.n_frames == traces.n_frames, CaptureContentError,
+            f"unused points span {unused.n_frames} frames but the traces {traces.n_frames}")
+    positions = traces.positions.copy()
+    provenance = traces.provenance.copy()
+    pairs, rest = structure.segments()
+    incident = segments_of_traces(structure, traces.n_markers)
+    available = np.ones(unused.n_points, bool)
+    offsets = unused.frame_offsets
+    limit = (1.0 + params.alpha) * rest
+
+    def fits(frame: int, column: int, point: np.ndarray) -> bool:
+        for s in incident[column]:
+            other = pairs[s, 1] if pairs[s, 0] == column else pairs[s, 0]
+            if not np.isnan(positions[frame, other, 0]) and np.linalg.norm(point - positions[frame, other]) > limit[s]:
+                return False  # eq. 3.4 (corrected): would stretch a segment
+        return True
+
+    for _ in range(params.max_rounds):
+        frames, columns, references = _gap_ends(provenance != Provenance.MISSING)
+        counts = offsets[frames + 1] - offsets[frames]
+        slot = np.repeat(np.arange(len(frames)), counts)
+        point = np.concatenate([np.arange(offsets[f], offsets[f + 1]) for f in frames]) if len(frames) else np.zeros(0, np.int64)
+        keep = available[point]
+        slot, point = slot[keep], point[keep]
+        distance = np.linalg.norm(unused.positions[point] - positions[references[slot], columns[slot]], axis=-1)
+        near = distance <= params.max_distance
+        slot, point, distance = slot[near], point[near], distance[near]
+        added = 0
+        for index in np.argsort(distance, kind="stable"):  # eq. 3.9: nearest pairs first, each used once
+            frame, column, p = int(frames[slot[index]]), int(columns[slot[index]]), int(point[index])
+            if not available[p] or provenance[frame, column] != Provenance.MISSING:
+                continue
+            if fits(frame, column, unused.positions[p]):
+                positions[frame, column] = unused.positions[p]
+                provenance[frame, column] = Provenance.RECOVERED_UNUSED
+                available[p] = False
+                added += 1
+        if added == 0:
+            break
+    frame_of = unused.frame_of_point()[available]
+    remaining = UnlabeledFrames(
+        positions=unused.positions[available],
+        frame_offsets=np.concatenate([[0], np.cumsum(np.bincount(frame_of, minlength=unused.n_frames))]),
+        meta=unused.meta,
+        labels=None if unused.labels is None else unused.labels[available],
+    )
+    return traces.replace(positions=positions, provenance=provenance), remaining

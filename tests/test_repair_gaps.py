@@ -1,0 +1,163 @@
+"""Gap repair (3.4.3) against the truth of swinging ropes."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from nrusd.capture.model import LabeledTraces, Provenance
+from nrusd.errors import ParameterError
+from nrusd.repair.gaps import GapParams, fill_gaps, find_gaps, midpoint_estimate, order_gaps
+from nrusd.repair.stretch import is_stretched
+from test_repair_stretch import make_swinging_ropes
+
+
+def cut(truth: LabeledTraces, *gaps: tuple[int, int, int]) -> LabeledTraces:
+    """Truth with (column, start, stop) samples removed."""
+    positions = truth.positions.copy()
+    for column, start, stop in gaps:
+        positions[start:stop, column] = np.nan
+    return LabeledTraces.from_positions(positions, truth.meta)
+
+
+def gap_error(filled: LabeledTraces, truth: LabeledTraces, column: int, start: int, stop: int) -> float:
+    return float(np.linalg.norm(filled.positions[start:stop, column] - truth.positions[start:stop, column], axis=-1).mean())
+
+
+def linear_error(truth: LabeledTraces, column: int, start: int, stop: int) -> float:
+    k, e = start - 1, stop
+    w = ((np.arange(start, stop) - k) / (e - k))[:, None]
+    guess = truth.positions[k, column] + w * (truth.positions[e, column] - truth.positions[k, column])
+    return float(np.linalg.norm(guess - truth.positions[start:stop, column], axis=-1).mean())
+
+
+@pytest.fixture(scope="module")
+def ropes():
+    return make_swinging_ropes(n_frames=400, seed=3)
+
+
+def test_small_gaps_are_linear(ropes):
+    truth, structure = ropes
+    filled = fill_gaps(cut(truth, (2, 100, 104)), structure)
+    assert (filled.provenance[100:104, 2] == Provenance.LINEAR).all()
+    k, e = truth.positions[99, 2], truth.positions[104, 2]
+    expected = k + (np.arange(1, 5) / 5)[:, None] * (e - k)
+    np.testing.assert_allclose(filled.positions[100:104, 2], expected)
+    # everything else untouched
+    assert (filled.provenance[:100] == Provenance.MEASURED).all()
+    np.testing.assert_array_equal(filled.positions[:100], truth.positions[:100])
+
+
+@pytest.mark.parametrize("column", [1, 2, 4])  # near the anchor, interior, rope end
+def test_long_gaps_beat_linear_interpolation_at_least_twofold(ropes, column):
+    truth, structure = ropes
+    for start, length in ((60, 25), (150, 50), (250, 80)):
+        filled = fill_gaps(cut(truth, (column, start, start + length)), structure)
+        assert (filled.provenance[start : start + length, column] == Provenance.MIDPOINT).all()
+        assert gap_error(filled, truth, column, start, start + length) < 0.5 * linear_error(truth, column, start, start + length)
+
+
+def test_dissertation_midpoint_method_is_selectable_and_beats_linear_on_long_gaps(ropes):
+    truth, structure = ropes
+    params = GapParams(method="midpoint")
+    errors, linear = [], []
+    for column, start in ((2, 50), (3, 150), (4, 250)):
+        filled = fill_gaps(cut(truth, (column, start, start + 80)), structure, params)
+        assert (filled.provenance[start : start + 80, column] == Provenance.MIDPOINT).all()
+        errors.append(gap_error(filled, truth, column, start, start + 80))
+        linear.append(linear_error(truth, column, start, start + 80))
+    assert np.mean(errors) < 0.5 * np.mean(linear)
+
+
+def test_fast_path_without_probes_still_beats_linear_and_keeps_lengths(ropes):
+    truth, structure = ropes
+    holey = cut(truth, (2, 120, 180), (3, 130, 170))
+    filled = fill_gaps(holey, structure, GapParams(n_probes=0))
+    assert filled.present.all() and not is_stretched(filled.positions, structure, 0.12).any()
+    for column, start, stop in ((2, 120, 180), (3, 130, 170)):
+        assert gap_error(filled, truth, column, start, stop) < 0.5 * linear_error(truth, column, start, stop)
+
+
+def test_filled_samples_never_stretch_a_segment(ropes):
+    truth, structure = ropes
+    positions = truth.positions.copy()
+    positions[100:140, 3] = np.nan
+    positions[90:150, 4] += [0.0, -0.02, 0.0]  # the rope end measured 2 cm off: a fill next to it must not overstretch
+    holey = LabeledTraces.from_positions(positions, truth.meta)
+    filled = fill_gaps(holey, structure, GapParams(max_stretch=0.1))
+    pairs, rest = structure.segments()
+    for a, b in ((2, 3), (3, 4)):
+        lengths = np.linalg.norm(filled.positions[100:140, a] - filled.positions[100:140, b], axis=-1)
+        assert lengths.max() <= 1.1 * 0.2 * (1 + 1e-6)
+
+
+def test_filled_gap_converges_to_truth_as_it_shrinks(ropes):
+    truth, structure = ropes
+    errors = [gap_error(fill_gaps(cut(truth, (3, 200, 200 + n)), structure), truth, 3, 200, 200 + n) for n in (80, 40, 10)]
+    assert errors[0] > errors[1] > errors[2]
+    assert errors[2] < 1e-3  # under a millimetre for a 10-frame gap
+
+
+def test_gap_session_of_neighbouring_markers_is_filled_without_stretch(ropes):
+    truth, structure = ropes
+    holey = cut(truth, (1, 100, 160), (2, 110, 140), (3, 90, 180), (7, 30, 45))
+    filled = fill_gaps(holey, structure)
+    assert filled.present.all()
+    assert not is_stretched(filled.positions, structure, 0.12).any()
+    for column, start, stop in ((1, 100, 160), (2, 110, 140), (3, 90, 180)):
+        assert gap_error(filled, truth, column, start, stop) < 0.5 * linear_error(truth, column, start, stop)
+
+
+def test_gaps_are_ordered_shortest_first_then_least_motion():
+    present = np.ones((50, 3), bool)
+    present[10:30, 0] = False
+    present[5:15, 1] = False
+    present[20:30, 2] = False
+    positions = np.zeros((50, 3, 3))
+    positions[:, 1, 0] = np.linspace(0, 1, 50)  # trace 1 moves, trace 2 does not
+    order = order_gaps(find_gaps(present), positions)
+    assert [(g.column, g.length) for g in order] == [(2, 10), (1, 10), (0, 20)]
+
+
+def test_trace_ends_are_extrapolated_and_an_empty_trace_stays_empty(ropes):
+    truth, structure = ropes
+    holey = cut(truth, (4, 0, 30), (9, 370, 400))
+    positions = holey.positions.copy()
+    positions[:, 6] = np.nan
+    holey = LabeledTraces.from_positions(positions, truth.meta)
+    filled = fill_gaps(holey, structure)
+    assert (filled.provenance[:30, 4] == Provenance.EXTRAPOLATED).all()
+    assert (filled.provenance[370:, 9] == Provenance.EXTRAPOLATED).all()
+    assert (filled.provenance[:, 6] == Provenance.MISSING).all()
+    # held offset to the neighbour: close to the truth near the known end
+    assert np.linalg.norm(filled.positions[29, 4] - truth.positions[29, 4]) < 0.01
+    off = fill_gaps(holey, structure, GapParams(extrapolate=False))
+    assert (off.provenance[:30, 4] == Provenance.MISSING).all()
+
+
+def test_midpoint_estimate_is_exact_for_a_rigidly_translating_pair():
+    offset = np.array([0.05, -0.19, 0.02])
+    m_j = np.array([[0.0, 1.0, 0.0], [0.1, 1.1, 0.0], [0.2, 1.2, 0.0]])  # frames k, c, k+n
+    m_i = m_j + offset
+    estimate = midpoint_estimate(m_i[0], m_i[2], m_j[0], m_j[2], m_j[1], None, alpha=1.0, beta=0.0)
+    np.testing.assert_allclose(estimate, m_i[1], atol=1e-12)
+    # batched, and the beta term turns the estimate towards the neighbour direction at distance l^c (eq. 3.8)
+    tilted = midpoint_estimate(m_i[[0]], m_i[[2]], m_j[[0]], m_j[[2]], m_j[[1]], np.array([[1.0, 0, 0]]), 1.0, 10.0)
+    assert tilted.shape == (1, 3)
+    assert np.linalg.norm(tilted[0] - m_j[1]) == pytest.approx(np.linalg.norm(offset))
+    assert tilted[0, 0] - m_j[1, 0] > estimate[0] - m_j[1, 0]
+
+
+def test_traces_on_no_rope_get_only_interior_gaps_filled_linearly(ropes):
+    truth, structure = ropes
+    single = type(structure)((structure.ropes[0],), (structure.rest_lengths[0],))
+    filled = fill_gaps(cut(truth, (7, 100, 140), (8, 300, 400)), single)
+    assert (filled.provenance[100:140, 7] == Provenance.LINEAR).all()
+    assert (filled.provenance[300:, 8] == Provenance.MISSING).all()
+
+
+@pytest.mark.parametrize("changes", [{"small_gap": 0}, {"method": "spline"}, {"alpha": -1.0},
+                                     {"alpha": 0.0, "beta": 0.0}, {"context": 0}, {"n_probes": 9},
+                                     {"max_stretch": 0.0}])
+def test_bad_gap_parameters_name_the_parameter(changes):
+    with pytest.raises(ParameterError, match=next(iter(changes))):
+        GapParams(**changes)

@@ -1,0 +1,70 @@
+"""Eq. 3.4 stretch helpers, and the swinging-rope generator the repair tests share."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from nrusd.capture.model import CaptureMeta, LabeledTraces
+from nrusd.errors import ParameterError
+from nrusd.repair.stretch import check_alpha, is_stretched, segment_lengths, segments_of_traces, stretch_ratios
+from nrusd.rope.structure import RopeStructure
+
+
+def make_swinging_ropes(n_frames: int = 400, n_ropes: int = 2, n_markers: int = 5, seed: int = 0,
+                        segment: float = 0.2, amplitude: float = 0.35, rate: float = 100.0):
+    """Inextensible hanging chains, each segment swinging in two planes: (truth traces, structure).
+
+    Segment ``k`` of a rope points down, turned by the sum of the first
+    ``k`` joint angles (each a sum of two sinusoids), so the ropes bend and
+    swing smoothly with exact rest lengths. Ropes hang 0.6 m apart.
+    """
+    rng = np.random.default_rng(seed)
+    t = np.arange(n_frames) / rate
+    positions = np.zeros((n_frames, n_ropes * n_markers, 3))
+    ropes = []
+    for r in range(n_ropes):
+        columns = np.arange(r * n_markers, (r + 1) * n_markers)
+        ropes.append(columns)
+        freq = rng.uniform(0.4, 1.2, size=(n_markers - 1, 2, 2))
+        phase = rng.uniform(0, 2 * np.pi, size=(n_markers - 1, 2, 2))
+        weight = amplitude / np.arange(1, n_markers)[:, None, None]
+        angles = (weight[..., None] * np.sin(2 * np.pi * freq[..., None] * t + phase[..., None])).sum(axis=2)
+        swing_x, swing_z = np.cumsum(angles[:, 0], axis=0), np.cumsum(angles[:, 1], axis=0)  # (K-1, F)
+        direction = np.stack([np.sin(swing_x) * np.cos(swing_z), -np.cos(swing_x) * np.cos(swing_z), np.sin(swing_z)], axis=-1)
+        anchor = np.array([0.6 * r, 2.0, 0.0])
+        chain = anchor + segment * np.concatenate([np.zeros((1, n_frames, 3)), np.cumsum(direction, axis=0)])
+        positions[:, columns] = chain.transpose(1, 0, 2)
+    structure = RopeStructure(tuple(ropes), tuple(np.full(n_markers - 1, segment) for _ in ropes))
+    return LabeledTraces.from_positions(positions, CaptureMeta(rate=rate, source_format="synthetic")), structure
+
+
+def test_generator_ropes_keep_their_rest_lengths():
+    truth, structure = make_swinging_ropes()
+    ratios = stretch_ratios(truth.positions, structure)
+    assert ratios.shape == (truth.n_frames, 8)
+    np.testing.assert_allclose(ratios, 1.0, atol=1e-12)
+    assert not is_stretched(truth.positions, structure, 0.12).any()
+    # and they do move: the tips travel tens of centimetres
+    assert np.ptp(truth.positions[:, structure.ropes[0][-1]], axis=0).max() > 0.2
+
+
+def test_stretched_means_longer_than_one_plus_alpha_rest_lengths():
+    structure = RopeStructure((np.array([0, 1, 2]),), (np.array([0.2, 0.2]),))
+    positions = np.array([[[0, 0, 0], [0, -0.2 * 1.11, 0], [0, -0.2 * 1.11 - 0.2 * 1.13, 0]]], float)
+    assert is_stretched(positions, structure, 0.12).tolist() == [[False, True]]
+    # the printed eq. 3.4 (length > alpha x rest) would call both stretched
+    assert (segment_lengths(positions, structure.segments()[0]) > 0.12 * 0.2).all()
+    positions[0, 2] = np.nan
+    assert is_stretched(positions, structure, 0.12).tolist() == [[False, False]]
+
+
+def test_segments_of_traces_lists_one_or_two_segments():
+    structure = RopeStructure((np.array([3, 1, 0]), np.array([2])), (np.array([0.1, 0.1]), np.zeros(0)))
+    incident = segments_of_traces(structure, 5)
+    assert [sorted(s.tolist()) for s in incident] == [[1], [0, 1], [], [0], []]
+
+
+@pytest.mark.parametrize("alpha", [0.0, 1.0, float("nan"), -0.1])
+def test_bad_alpha_is_a_parameter_error(alpha):
+    with pytest.raises(ParameterError, match="alpha"):
+        check_alpha(alpha)

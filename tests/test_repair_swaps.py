@@ -1,0 +1,116 @@
+"""Swap repair (3.4.2), both methods, on ropes whose tips cross and get their labels exchanged."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from nrusd.capture.model import CaptureMeta, LabeledTraces, Provenance
+from nrusd.errors import ParameterError
+from nrusd.repair.stretch import is_stretched
+from nrusd.repair.swaps import SwapParams, repair_swaps
+from nrusd.rope.structure import RopeStructure
+
+N_FRAMES = 120
+
+
+def crossing_ropes():
+    """Two 3-marker ropes 0.15 m apart whose tips swing into each other at frame 60 and straight back.
+
+    Returns (truth, structure, frame at which the tips are closest).
+    """
+    theta = np.clip(0.39 - 0.04 * np.abs(np.arange(N_FRAMES) - 60), -0.2, None)
+    positions = np.zeros((N_FRAMES, 6, 3))
+    for rope, (x, sign) in enumerate(((0.0, 1.0), (0.15, -1.0))):
+        positions[:, 3 * rope] = [x, 0.0, 0.0]
+        positions[:, 3 * rope + 1] = [x, -0.2, 0.0]
+        positions[:, 3 * rope + 2] = np.stack([x + sign * 0.2 * np.sin(theta), -0.2 - 0.2 * np.cos(theta),
+                                               np.full(N_FRAMES, 0.002 * rope)], axis=1)
+    structure = RopeStructure.from_positions([np.arange(3), np.arange(3, 6)], positions[0])
+    closest = int(np.argmin(np.linalg.norm(positions[:, 2] - positions[:, 5], axis=1)))
+    return LabeledTraces.from_positions(positions, CaptureMeta(rate=100.0)), structure, closest
+
+
+def swapped_after(traces: LabeledTraces, frame: int, a: int, b: int) -> LabeledTraces:
+    positions = traces.positions.copy()
+    positions[frame:, [a, b]] = positions[frame:, [b, a]]
+    return LabeledTraces.from_positions(positions, traces.meta)
+
+
+@pytest.mark.parametrize("method", ["case", "brute"])
+def test_a_swap_after_a_close_pass_is_undone(method):
+    truth, structure, closest = crossing_ropes()
+    tracked = swapped_after(truth, closest + 1, 2, 5)
+    assert is_stretched(tracked.positions, structure, 0.12).any()
+    repaired, report = repair_swaps(tracked, structure, SwapParams(), method=method)
+    assert report.n_swaps == 1
+    # exchanged back from just after the closest approach, where the labels crossed
+    assert report.swaps[0, 0] == closest + 1
+    assert set(report.swaps[0, 1:]) == {2, 5}
+    assert not is_stretched(repaired.positions, structure, 0.12).any()
+    np.testing.assert_allclose(repaired.positions, truth.positions)
+    moved = repaired.provenance == Provenance.SWAPPED
+    assert moved[closest + 1 :, [2, 5]].all() and moved.sum() == 2 * (N_FRAMES - closest - 1)
+
+
+@pytest.mark.parametrize("method", ["case", "brute"])
+def test_clean_traces_are_left_alone(method):
+    truth, structure, _ = crossing_ropes()
+    repaired, report = repair_swaps(truth, structure, method=method)
+    assert report.n_swaps == 0
+    np.testing.assert_array_equal(repaired.positions, truth.positions)
+    assert (repaired.provenance == Provenance.MEASURED).all()
+
+
+def test_case_method_finds_a_swap_when_a_trace_resumes_after_a_long_gap():
+    truth, structure, closest = crossing_ropes()
+    tracked = swapped_after(truth, 90, 2, 5)
+    positions = tracked.positions.copy()
+    positions[70:90, 2] = np.nan  # trace 2 lost for 20 frames, then picks up the other tip
+    tracked = LabeledTraces.from_positions(positions, truth.meta)
+    params = SwapParams(min_dist=0.001)  # no close-pass candidates: only the resume-after-gap case remains
+    repaired, report = repair_swaps(tracked, structure, params, method="case")
+    assert report.n_swaps == 1 and report.swaps[0].tolist() == [90, 2, 5]
+    np.testing.assert_allclose(repaired.positions[90:], truth.positions[90:])
+
+
+def test_a_genuine_stretch_without_a_partner_is_not_swapped():
+    truth, structure, _ = crossing_ropes()
+    positions = truth.positions.copy()
+    positions[60:, 2] += [0.0, -0.1, 0.0]  # the tip pulled away: stretched, but no swap explains it
+    tracked = LabeledTraces.from_positions(positions, truth.meta)
+    for method in ("case", "brute"):
+        repaired, report = repair_swaps(tracked, structure, method=method)
+        assert report.n_swaps == 0
+        np.testing.assert_array_equal(repaired.positions, tracked.positions)
+
+
+def test_brute_force_reports_the_permutation_cap():
+    truth, structure, closest = crossing_ropes()
+    tracked = swapped_after(truth, closest + 1, 2, 5)
+    repaired, report = repair_swaps(tracked, structure, SwapParams(max_permutations=6), method="brute")
+    assert report.n_swaps == 0 and report.n_capped_frames > 0
+    assert "max_permutations=6" in report.messages[0] and "skipped" in report.messages[0]
+
+
+@pytest.mark.parametrize("changes", [{"alpha": 0.0}, {"min_dist": -1.0}, {"max_gap_len": -1}, {"n_after": 1.5},
+                                     {"max_permutations": 1}])
+def test_bad_swap_parameters_name_the_parameter(changes):
+    with pytest.raises(ParameterError, match=next(iter(changes))):
+        SwapParams(**changes)
+
+
+def test_unknown_method_is_a_parameter_error():
+    truth, structure, _ = crossing_ropes()
+    with pytest.raises(ParameterError, match="swap method"):
+        repair_swaps(truth, structure, method="guess")
+
+
+@pytest.mark.parametrize("method", ["case", "brute"])
+def test_a_swap_the_tracker_undid_itself_is_repaired_only_while_it_lasted(method):
+    truth, structure, closest = crossing_ropes()
+    positions = truth.positions.copy()
+    positions[closest + 1 : 100, [2, 5]] = positions[closest + 1 : 100, [5, 2]]  # swapped, then swapped back at 100
+    repaired, report = repair_swaps(LabeledTraces.from_positions(positions, truth.meta), structure, method=method)
+    assert report.n_swaps == 1
+    np.testing.assert_allclose(repaired.positions, truth.positions)
+    assert (repaired.provenance[100:] == Provenance.MEASURED).all()

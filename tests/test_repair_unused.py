@@ -1,0 +1,83 @@
+"""Adding unused data back into gaps (3.4.4, eq. 3.9)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from nrusd.capture.model import LabeledTraces, Provenance, UnlabeledFrames
+from nrusd.errors import CaptureContentError, ParameterError
+from nrusd.repair.unused import UnusedParams, add_unused
+from test_repair_stretch import make_swinging_ropes
+
+
+def cloud(n_frames: int, points: dict[int, list[np.ndarray]], meta) -> UnlabeledFrames:
+    frames = [np.array(points.get(f, []), float).reshape(-1, 3) for f in range(n_frames)]
+    return UnlabeledFrames.from_frames(frames, meta)
+
+
+@pytest.fixture(scope="module")
+def ropes():
+    return make_swinging_ropes(n_frames=200, seed=5)
+
+
+def test_a_gap_is_refilled_from_its_unused_locations_and_ghosts_stay_unused(ropes):
+    truth, structure = ropes
+    positions = truth.positions.copy()
+    positions[50:70, 3] = np.nan
+    traces = LabeledTraces.from_positions(positions, truth.meta)
+    points = {f: [truth.positions[f, 3], truth.positions[f, 3] + [0.5, 0.0, 0.0]] for f in range(50, 70)}
+    points[10] = [[3.0, 3.0, 3.0]]
+    unused = cloud(truth.n_frames, points, truth.meta)
+    filled, remaining = add_unused(traces, unused, structure)
+    assert (filled.provenance[50:70, 3] == Provenance.RECOVERED_UNUSED).all()
+    np.testing.assert_array_equal(filled.positions, truth.positions)
+    assert remaining.n_points == 21  # the far ghosts only
+    is_far = np.linalg.norm(remaining.positions - [3.0, 3.0, 3.0], axis=1) < 1e-12
+    is_ghost = np.abs(remaining.positions[:, 0] - truth.positions[remaining.frame_of_point(), 3, 0] - 0.5) < 1e-12
+    assert np.all(is_far | is_ghost) and is_far.sum() == 1
+
+
+def test_an_unused_location_that_would_stretch_the_rope_is_not_taken(ropes):
+    truth, structure = ropes
+    positions = truth.positions.copy()
+    positions[100:105, 4] = np.nan  # the rope's last marker
+    traces = LabeledTraces.from_positions(positions, truth.meta)
+    # 2.9 cm from the previous sample, straight away from the neighbour: 0.229 m > 1.12 x 0.2 m
+    outward = truth.positions[99, 4] - truth.positions[99, 3]
+    ghost = truth.positions[99, 4] + 0.029 * outward / np.linalg.norm(outward)
+    unused = cloud(truth.n_frames, {100: [ghost]}, truth.meta)
+    filled, remaining = add_unused(traces, unused, structure)
+    assert (filled.provenance[100:105, 4] == Provenance.MISSING).all()
+    assert remaining.n_points == 1
+    # a looser stretch tolerance accepts it
+    filled, remaining = add_unused(traces, unused, structure, UnusedParams(alpha=0.2))
+    assert filled.provenance[100, 4] == Provenance.RECOVERED_UNUSED and remaining.n_points == 0
+
+
+def test_a_location_goes_to_the_gap_end_nearest_to_it(ropes):
+    truth, structure = ropes
+    positions = truth.positions.copy()
+    positions[120, [1, 6]] = np.nan
+    traces = LabeledTraces.from_positions(positions, truth.meta)
+    unused = cloud(truth.n_frames, {120: [truth.positions[120, 6]]}, truth.meta)
+    filled, remaining = add_unused(traces, unused, structure, UnusedParams(max_distance=2.0))
+    assert filled.provenance[120, 6] == Provenance.RECOVERED_UNUSED
+    assert filled.provenance[120, 1] == Provenance.MISSING and remaining.n_points == 0
+
+
+def test_nothing_unused_changes_nothing(ropes):
+    truth, structure = ropes
+    same, remaining = add_unused(truth, None, structure)
+    assert same is truth and remaining is None
+
+
+def test_unused_frames_must_match_the_traces(ropes):
+    truth, structure = ropes
+    with pytest.raises(CaptureContentError, match="frames"):
+        add_unused(truth, cloud(10, {0: [[0, 0, 0]]}, truth.meta), structure)
+
+
+@pytest.mark.parametrize("changes", [{"alpha": 2.0}, {"max_distance": 0.0}, {"max_rounds": 0}])
+def test_bad_unused_parameters_name_the_parameter(changes):
+    with pytest.raises(ParameterError, match=next(iter(changes))):
+        UnusedParams(**changes)
