@@ -6,8 +6,8 @@ import csv
 import numpy as np
 import pytest
 
-from nrusd.eval.gapfill import (RopeData, error_by_length, gap_errors, plot_png, random_gaps, standard_fillers,
-                                write_csv)
+from nrusd.deliver.preview import plot_lines
+from nrusd.eval.gapfill import RopeData, error_by_length, gap_errors, random_gaps, standard_fillers, write_csv
 from nrusd.rope.structure import RopeStructure
 from test_repair_stretch import make_swinging_ropes
 
@@ -53,7 +53,8 @@ def test_csv_and_png_of_error_against_gap_length(rope_data, tmp_path):
     rows = list(csv.reader(open(tmp_path / "fig38.csv")))
     assert rows[0] == ["gap_length", "n_gaps", "ours_mm", "linear_mm"] and len(rows) == len(lengths) + 1
     assert float(rows[1][3]) == pytest.approx(means["linear"][0] * 1000, abs=1e-4)
-    plot_png(tmp_path / "fig38.png", lengths, means, title="test")
+    plot_lines(tmp_path / "fig38.png", lengths, {name: m * 1000 for name, m in means.items()},
+               x_label="gap length (frames)", y_label="mean error (mm)", title="test")
     import OpenImageIO as oiio
 
     image = oiio.ImageInput.open(str(tmp_path / "fig38.png"))

@@ -23,11 +23,11 @@ for _name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import numpy as np  # noqa: E402
 
+from nrusd.deliver.preview import plot_lines  # noqa: E402
 from nrusd.eval.gapfill import (  # noqa: E402
     RopeData,
     error_by_length,
     gap_errors,
-    plot_png,
     random_gaps,
     standard_fillers,
     write_csv,
@@ -115,7 +115,8 @@ def main(argv: list[str] | None = None) -> int:
         errors = gap_errors(data, gaps, fillers)
         lengths, counts, means = error_by_length(gaps, errors)
         write_csv(args.out / f"gapfill_{label}.csv", lengths, counts, means)
-        plot_png(args.out / f"gapfill_{label}.png", lengths, means, title=f"Fig. 3.8 protocol, {label} ropes")
+        plot_lines(args.out / f"gapfill_{label}.png", lengths, {name: m * 1000 for name, m in means.items()},
+                   x_label="gap length (frames)", y_label="mean error (mm)", title=f"Fig. 3.8 protocol, {label} ropes")
         summarize(f"{label} ({', '.join(d.name for d in data)}; {time.perf_counter() - started:.0f} s)", gaps, errors)
     print(f"\nwrote {args.out}/gapfill_*.csv and .png")
     return 0

@@ -152,3 +152,26 @@ def contact_sheet(images: list[np.ndarray], columns: int) -> np.ndarray:
         r, c = divmod(index, columns)
         sheet[r * height:(r + 1) * height, c * width:(c + 1) * width] = image
     return sheet
+
+
+LINE_COLOURS = ["black", "tab:red", "tab:blue", "tab:orange", "tab:green", "tab:purple", "tab:brown", "tab:pink",
+                "tab:gray", "tab:olive", "tab:cyan"]
+
+
+def plot_lines(output_path: str | os.PathLike, x: np.ndarray, series: dict[str, np.ndarray], *, x_label: str,
+               y_label: str, title: str = "", size: tuple[int, int] = (1000, 650)) -> Path:
+    """A line chart PNG (pyvista Chart2D), one line per named series; the first is drawn bold.
+
+    Used for Fig. 3.8 (mean gap-filling error against gap length per filler).
+    """
+    pv = _pyvista()
+    chart = pv.Chart2D(x_label=x_label, y_label=y_label)
+    chart.title = title
+    for index, (name, values) in enumerate(series.items()):
+        chart.line(np.asarray(x, dtype=float), np.asarray(values, dtype=float),
+                   color=LINE_COLOURS[index % len(LINE_COLOURS)], width=3.0 if index == 0 else 1.5, label=name)
+    plotter = pv.Plotter(off_screen=True, window_size=list(size))
+    plotter.add_chart(chart)
+    image = plotter.screenshot(return_img=True)
+    plotter.close()
+    return write_image(np.asarray(image[..., :3], dtype=np.uint8), output_path)

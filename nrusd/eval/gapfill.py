@@ -216,22 +216,3 @@ def write_csv(path: str | os.PathLike, lengths: np.ndarray, counts: np.ndarray, 
         for row, (length, count) in enumerate(zip(lengths, counts)):
             writer.writerow([int(length), int(count)] + [f"{means[name][row] * 1000:.4f}" for name in means])
 
-
-def plot_png(path: str | os.PathLike, lengths: np.ndarray, means: dict[str, np.ndarray], title: str = "") -> None:
-    """Fig. 3.8 as a PNG: mean error (mm) against gap length (frames), one line per filler (pyvista chart)."""
-    os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
-    try:
-        import pyvista as pv
-    except ImportError as error:  # pragma: no cover - pyvista is a core dependency
-        raise ParameterError(f"plotting needs pyvista ({error})") from None
-    colours = ["black", "tab:red", "tab:blue", "tab:orange", "tab:green", "tab:purple", "tab:brown", "tab:pink",
-               "tab:gray", "tab:olive", "tab:cyan"]
-    chart = pv.Chart2D(x_label="gap length (frames)", y_label="mean error (mm)")
-    chart.title = title
-    for index, (name, values) in enumerate(means.items()):
-        chart.line(lengths.astype(float), values * 1000.0, color=colours[index % len(colours)],
-                   width=3.0 if index == 0 else 1.5, label=name)
-    plotter = pv.Plotter(off_screen=True, window_size=(1000, 650))
-    plotter.add_chart(chart)
-    plotter.screenshot(str(path))
-    plotter.close()
