@@ -56,3 +56,22 @@ def test_console_script_exit_code_and_no_traceback(tmp_path):
                             capture_output=True, text=True)
     assert result.returncode == 1
     assert "Traceback" not in result.stderr
+
+
+def test_every_package_is_listed_for_installation():
+    """pyproject lists packages explicitly (schemas/ and assets/ are mapped in), so a new one must be added."""
+    import tomllib
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parent.parent
+    config = tomllib.loads((repo / "pyproject.toml").read_text())["tool"]["setuptools"]
+    listed = set(config["packages"])
+    folders = {
+        ".".join(path.parent.relative_to(repo).parts)
+        for path in (repo / "nrusd").rglob("__init__.py")
+    }
+    assert folders <= listed, f"add to pyproject packages: {sorted(folders - listed)}"
+    mapped = config["package-dir"]
+    for package in listed:
+        folder = repo / mapped.get(package, package.replace(".", "/"))
+        assert (folder / "__init__.py").is_file(), f"{package}: no {folder}/__init__.py"
