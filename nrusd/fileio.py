@@ -38,3 +38,18 @@ def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
         raise
 
 
+
+
+@contextlib.contextmanager
+def removed_on_failure(paths: list) -> Iterator[None]:
+    """Remove the files in ``paths`` if the block fails: no half of a multi-file output.
+
+    ``paths`` is read when the block fails, so a list the block appends each
+    written file to is cleaned up to wherever the block got.
+    """
+    try:
+        yield
+    except BaseException:
+        for path in paths:
+            Path(path).unlink(missing_ok=True)
+        raise

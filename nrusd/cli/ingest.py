@@ -90,6 +90,7 @@ def _ingest_whole(args, stream, provenance, traces_path):
     """One markers layer (and traces layer); returns (frames, points, meta, traces or None)."""
     from nrusd.capture.model import traces_from_labeled_frames
     from nrusd.capture.readers import collect_frames
+    from nrusd.fileio import removed_on_failure
     from nrusd.usd import write_markers_layer, write_traces_layer
 
     frames = collect_frames(stream)
@@ -99,11 +100,8 @@ def _ingest_whole(args, stream, provenance, traces_path):
         traces = traces_from_labeled_frames(frames, n_markers=len(frames.meta.marker_names))
     write_markers_layer(args.output, frames, provenance)
     if traces is not None:
-        try:
+        with removed_on_failure([args.output]):
             write_traces_layer(traces_path, traces, provenance, sublayers=(str(args.output),))
-        except BaseException:
-            args.output.unlink(missing_ok=True)  # no half of a two-file output
-            raise
     return frames.n_frames, frames.n_points, frames.meta, traces.n_markers if traces is not None else None
 
 

@@ -60,6 +60,7 @@ def run(args: argparse.Namespace) -> int:
 
     from nrusd.cli.common import parameters_from_args
     from nrusd.errors import CaptureContentError, ParameterError, require
+    from nrusd.fileio import removed_on_failure
     from nrusd.repair.tree_motion import TreeRepairParams, repair_tree_motion
     from nrusd.tree.model import TreeStructure
     from nrusd.tree.skeleton import SkeletonParams, estimate_skeleton, merge_duplicate_traces
@@ -122,11 +123,8 @@ def run(args: argparse.Namespace) -> int:
     define_skeleton(stage, list(traces.names), skeleton.parent, skeleton.root, skeleton.rest, traces.positions, tubes)
     save_stage(stage, args.output)
     if repaired_path is not None:
-        try:
+        with removed_on_failure([args.output]):
             write_traces_layer(repaired_path, traces, provenance, sublayers=(str(args.input),))
-        except BaseException:
-            args.output.unlink(missing_ok=True)  # no half of a two-file output
-            raise
         print(f"nrusd skeleton: repaired {report.n_spikes} spike(s), {report.n_small_gap_samples} small-gap and "
               f"{report.n_regression_samples} regression sample(s); {report.n_still_missing} still missing -> "
               f"{repaired_path}")

@@ -28,7 +28,8 @@ from nrusd.usd.capture_api import apply_capture_meta
 from nrusd.usd.curves import define_curves
 from nrusd.usd.layer import LayerProvenance, create_stage, save_stage
 from nrusd.usd.layers import CAPTURE_PATH
-from nrusd.usd.truth import _check_dir, _remove, register_scene_writer, write_capture_layers
+from nrusd.fileio import removed_on_failure
+from nrusd.usd.truth import _check_dir, register_scene_writer, write_capture_layers
 
 TREE_PATH = "/Capture/Tree"
 WIND_PATH = "/Capture/Wind"
@@ -91,14 +92,11 @@ def write_tree_scene(scene: TreeScene, out_dir: str | os.PathLike, provenance: L
     """markers.usd (with the fan metadata), truth.usd (with the per-trace truth), tree.usd; all or nothing."""
     out_dir = _check_dir(out_dir)
     written = write_capture_layers(scene, out_dir, provenance, per_trace=tree_per_trace(scene))
-    try:
+    with removed_on_failure(written):
         markers = Usd.Stage.Open(str(written[0]))
         author_fan(markers.GetPrimAtPath(CAPTURE_PATH), scene.fan_position, scene.wind_direction)
         save_stage(markers, written[0])
         written.append(write_tree_truth_layer(out_dir / TREE_FILE, scene, provenance, sublayers=(str(written[1]),)))
-    except BaseException:
-        _remove(written)
-        raise
     return written
 
 

@@ -23,6 +23,7 @@ from pxr import UsdGeom
 
 from nrusd.capture.rigs.scene import RopeScene, SyntheticScene
 from nrusd.errors import LayerContentError, ParameterError, require
+from nrusd.fileio import removed_on_failure
 from nrusd.usd.capture_api import apply_capture_meta
 from nrusd.usd.curves import define_curves
 from nrusd.usd.layer import LayerProvenance, create_stage, open_stage, save_stage
@@ -45,18 +46,10 @@ def write_capture_layers(
     """
     markers = write_markers_layer(out_dir / MARKERS_FILE, scene.frames, provenance)
     written = [markers]
-    try:
+    with removed_on_failure(written):
         written.append(write_traces_layer(out_dir / TRUTH_FILE, scene.truth, provenance,
                                           sublayers=(str(markers),), per_trace=per_trace))
-    except BaseException:
-        _remove(written)
-        raise
     return written
-
-
-def _remove(paths: list[Path]) -> None:
-    for path in paths:
-        Path(path).unlink(missing_ok=True)
 
 
 @functools.singledispatch
@@ -87,11 +80,8 @@ def _write_rope_scene(scene: RopeScene, out_dir: str | os.PathLike, provenance: 
     per_trace = {"rope": scene.rope_of_trace.astype(np.int64),
                  "orderAlongRope": scene.order_along_rope.astype(np.int64)}
     written = write_capture_layers(scene, out_dir, provenance, per_trace=per_trace)
-    try:
+    with removed_on_failure(written):
         written.append(write_rope_curves_layer(out_dir / CURVES_FILE, scene, provenance, sublayers=(str(written[1]),)))
-    except BaseException:
-        _remove(written)
-        raise
     return written
 
 
