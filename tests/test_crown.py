@@ -359,3 +359,13 @@ def test_leaf_growth_patterns(pattern, per_site):
     if per_site > 1:  # the leaves of one site are 360 / n degrees apart
         gaps = np.sort(np.mod(first_site - first_site[0], 2 * np.pi))
         assert np.allclose(np.diff(np.append(gaps, 2 * np.pi)), 2 * np.pi / per_site)
+
+
+def test_wind_dominated_flow_stays_bounded():
+    """4.7: when wind dominates, particles cannot reach the trunk; they must not run off (eq. 4.1 grows the step)."""
+    tips = true_tips()
+    params = FlowParams(wind_weight=50.0, gravity_weight=0.0)
+    crown = grow_crown(tips, params, wind_direction=np.array([1.0, 0.0, 0.0]), seed=1)
+    span = np.ptp(tips, axis=0).max()
+    assert np.abs(crown.tree.nodes - tips.mean(axis=0)).max() < 5 * span
+    assert crown.n_forced > 0  # the ones carried away joined the trunk and were counted

@@ -395,6 +395,9 @@ def _merge_groups(positions: np.ndarray, radius: float) -> tuple[int, np.ndarray
     return connected_components(graph, directed=False)
 
 
+MAX_REACH = 2.0  # x the farthest start: a particle further than this from the trunk is flowing away (4.7)
+
+
 def grow_crown(
     tips: np.ndarray,
     params: FlowParams | None = None,
@@ -455,6 +458,7 @@ def grow_crown(
     norm = np.linalg.norm(wind)
     wind = wind / norm * params.wind_strength if norm > 0 else np.zeros(3)
     trunk_tree = cKDTree(trunk)
+    reach = MAX_REACH * max(float(trunk_tree.query(starts)[0].max()), 1e-3)
 
     n_trunk = len(trunk)
     nodes = [trunk, starts]
@@ -470,7 +474,7 @@ def grow_crown(
             _, nearest = trunk_tree.query(position)
             links_child.append(current)
             links_parent.append(nearest)
-            n_forced = len(position)
+            n_forced += len(position)
             break
         n_steps += 1
         distance, nearest = trunk_tree.query(position)
@@ -483,6 +487,15 @@ def grow_crown(
         direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-12)
         step = params.beta * distance  # eq. 4.1
         position = position + step[:, None] * direction  # eq. 4.3
+        # a particle the wind carries away from the trunk would run off geometrically (the step grows with
+        # its distance, eq. 4.1): 4.7 warns of it; such a particle joins the nearest trunk node as at max_steps
+        distance, nearest = trunk_tree.query(position)
+        lost = distance > reach
+        if lost.any():
+            links_child.append(current[lost])
+            links_parent.append(nearest[lost])
+            n_forced += int(lost.sum())
+            position, current = position[~lost], current[~lost]
         # merge particles with each other: the group continues from its mean (Fig. 4.7c, point AB)
         n_groups, group = _merge_groups(position, merge_radius)
         group_size = np.bincount(group, minlength=n_groups)
