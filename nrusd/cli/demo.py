@@ -30,8 +30,9 @@ def demo_steps(out: Path) -> list[tuple[str, list[str]]]:
         ("reconstruct the five dangling ropes (ch. 3.4)", ["rope", o("ropes_markers.usd"), "-o", o("ropes.usd")]),
         ("synthesize a dropping rope with ground truth (3.5)",
          ["synth", "dropping-rope", "--seed", "2", "--duration", "6", "-o", o("synth_drop")]),
-        ("reconstruct it in reverse time (3.5)",
-         ["rope", o("synth_drop/markers.usd"), "-o", o("drop_rope.usd"), "--reverse"]),
+        # the rig's rope lies still on the bar first and is still swinging at the end, so it runs forward
+        # (the dissertation's take ended still and ran in reverse: --reverse)
+        ("reconstruct it (3.4)", ["rope", o("synth_drop/markers.usd"), "-o", o("drop_rope.usd")]),
         ("score it against the truth", ["eval", "traces", o("drop_rope.usd"), "--truth", o("synth_drop/truth.usd")]),
         ("ingest the embedded dense branch-marker capture, labeled (2.3)",
          ["ingest", str(ASSET_DIR / "tree_branches.c3d"), "-o", o("tree_branches.usd"), "--labeled"]),
