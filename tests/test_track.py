@@ -29,6 +29,7 @@ from nrusd.track import (
     track_rope_and_actor,
 )
 from nrusd.track.forward_difference import predict_series
+from nrusd.track.tracker import FrameLocations, agree_on
 from nrusd.track.structure import order_along_rope
 
 RATE = 100.0
@@ -148,6 +149,11 @@ def test_predict_positions_uses_each_traces_own_order():
     np.testing.assert_allclose(predicted[1], 3 * history[0, 1] - 3 * history[1, 1] + history[2, 1])
     np.testing.assert_allclose(predicted[2], history[0, 2])
     assert np.isnan(predicted[3]).all()
+    # a history without NaN takes the one-contraction path: the same predictions
+    history[2, 0] = 5.0
+    again = predict_positions(history, np.array([2, 3, 1, 0]))
+    np.testing.assert_allclose(again[:3], predicted[:3])
+    assert np.isnan(again[3]).all()
 
 
 # ---------------------------------------------------------------- first round (3.4.1)
@@ -324,6 +330,7 @@ def test_actor_markers_come_out_as_their_own_traces_and_ropes_get_temporary_mark
     # nothing lost: rope + actor + unused = every location
     n_taken = int((separated.rope.source >= 0).sum() + (separated.actor.source >= 0).sum())
     assert n_taken + separated.rope.unused.n_points == frames.n_points
+    assert set(separated.rope.disputed) <= set(separated.rope.unused_source)  # consensus: contested ones stay unused
     for part in (separated.rope, separated.actor):
         assert score_labeling(part.source, frames.labels).accuracy >= 0.99
     combined, structure = separated.combined_traces()
@@ -382,4 +389,122 @@ def test_real_ropes_are_labeled_accurately(shared_data):
         name = f"{path.parent.parent.name}/{path.name}"
         assert [len(r) for r in result.structure.ropes] == [n_markers], name
         labeling = result.report["labeling"]
-        assert labeling["accuracy"] >= 0.99 and labeling["recall"] >= 0.95, (name, labeling)
+        # consensus labeling (TrackParams.consensus) leaves what its trackers contradict each other on
+        # unused: accuracy is the target (issue 3), recall the price (0.92-1.0 on these files)
+        assert labeling["accuracy"] >= 0.999 and labeling["recall"] >= 0.9, (name, labeling)
+
+
+# ---------------------------------------------------------------- extensions: adaptive order, U-shaped ropes
+
+
+def accelerating_marker(acceleration: float, n_frames: int = 200):
+    """One marker still for a second, then moving with constant ``acceleration`` (m/s^2) along x."""
+    t = np.maximum(np.arange(n_frames) - int(RATE), 0) / RATE
+    positions = np.stack([0.5 * acceleration * t ** 2, np.ones_like(t), np.zeros_like(t)], axis=1)
+    return UnlabeledFrames.from_frames([p[None] for p in positions], CaptureMeta(rate=RATE))
+
+
+def test_adaptive_order_follows_an_acceleration_that_velocity_extrapolation_misses():
+    # order 2 misses a constant acceleration by a dt^2 = 2 cm per frame, beyond the 1.5 cm neighbourhood;
+    # order 3 follows it exactly, and the adaptive choice finds order 3 from the residuals
+    frames = accelerating_marker(200.0)
+    fixed = TrackParams(search_radius=0.015, max_coast_frames=0)
+    velocity = track_markers(frames, fixed)
+    adaptive = track_markers(frames, dataclasses.replace(fixed, order=3, adaptive_order=True))
+    assert (velocity.source[100:] < 0).mean() > 0.5
+    assert (adaptive.source >= 0).all()
+    # held still, the adaptive tracker keeps the same perfect labeling as the fixed one
+    still = swinging_ropes(2, 3.0)[0]
+    scores = score_labeling(track_markers(still, TrackParams(order=3, adaptive_order=True)).source, still.labels)
+    assert scores.accuracy == 1.0 and scores.recall == 1.0
+    with pytest.raises(ParameterError, match="order_residual_decay"):
+        TrackParams(order_residual_decay=0.0)
+
+
+# The jump-rope rig's ten rope markers at rest (make_scene("jump-rope", seed=1), mm): a U hanging
+# from hooks 0.3 m apart, arms closing in towards a 0.12 m bottom chord, markers 0.25 m apart along it
+U_SHAPED_ROPE = np.array([[0.143, 1.5, 0.8], [0.134, 1.25, 0.8], [0.122, 1.001, 0.8], [0.103, 0.751, 0.8],
+                          [0.061, 0.505, 0.8], [-0.061, 0.505, 0.8], [-0.103, 0.751, 0.8], [-0.122, 1.001, 0.8],
+                          [-0.134, 1.25, 0.8], [-0.143, 1.5, 0.8]])
+
+
+def test_order_along_a_rope_hanging_in_a_u_does_not_zig_zag_across_its_arms():
+    rest = U_SHAPED_ROPE
+    shuffled = np.random.default_rng(1).permutation(len(rest))
+    order = order_along_rope(rest[shuffled], hang_weight=TrackParams().hang_weight)
+    along = shuffled[order]
+    assert list(along) in (list(range(len(rest))), list(range(len(rest)))[::-1])
+    # without the vertical weighting the spanning tree branches across the arms
+    isotropic = shuffled[order_along_rope(rest[shuffled])]
+    assert list(isotropic) not in (list(range(len(rest))), list(range(len(rest)))[::-1])
+
+
+def test_jump_rope_structure_is_the_true_rope_order():
+    from nrusd.capture.rigs import make_scene
+
+    scene = make_scene("jump-rope", seed=1, duration=2.0)
+    rope = np.nonzero(scene.rope_of_trace >= 0)[0]
+    rest = scene.truth.positions[0][rope]
+    selection = RopeSelection(region=tuple(rest.min(0) - 0.05) + tuple(rest.max(0) + 0.05))
+    separated = track_rope_and_actor(scene.frames, TrackParams(stationary_seconds=scene.stationary_frames / scene.rate),
+                                     selection)
+    marker_of = score_labeling(separated.rope.source, scene.frames.labels).marker_of_trace
+    found = marker_of[separated.structure.ropes[0]]
+    truth = scene.structure.ropes[0]
+    assert list(found) in (list(truth), list(truth[::-1]))
+
+
+def test_frame_search_is_the_same_dense_or_by_kd_tree():
+    rng = np.random.default_rng(12)
+    locations, predicted = rng.uniform(0, 0.5, (60, 3)), rng.uniform(0, 0.5, (40, 3))
+    taken = rng.random(60) < 0.3
+    dense, tree = FrameLocations(locations, 1), FrameLocations(locations, FrameLocations.DENSE_PAIRS)
+    assert dense.tree is None and tree.tree is not None
+    for mask in (None, taken):
+        distance, nearest = dense.nearest(predicted, 0.06, mask)
+        distance_tree, nearest_tree = tree.nearest(predicted, 0.06, mask)
+        np.testing.assert_array_equal(nearest, nearest_tree)
+        np.testing.assert_allclose(distance, distance_tree, atol=1e-12)
+        found = nearest < len(locations)
+        assert 0 < found.sum() < len(predicted)  # some within the bound, some not
+        if mask is not None:
+            assert not mask[nearest[found]].any()
+
+
+def test_conflict_assignment_gives_the_losing_trace_another_location_in_its_neighbourhood():
+    meta = CaptureMeta(rate=RATE)
+    # two still markers 3 cm apart; the last frame's locations: one both traces are nearest to,
+    # and one that only trace 1's neighbourhood holds
+    still = [np.array([[0.0, 1.0, 0.0], [0.03, 1.0, 0.0]])] * 20
+    frames = UnlabeledFrames.from_frames(still + [np.array([[0.014, 1.0, 0.0], [0.065, 1.0, 0.0]])], meta)
+    params = TrackParams(stationary_seconds=0.2, search_radius=0.04)
+    first = int(np.argmin(track_markers(frames, params).traces.positions[0, :, 0]))
+    nearest = track_markers(frames, params).source[-1]
+    assert nearest[first] == frames.n_points - 2 and nearest[1 - first] == -1  # Fig. 3.3: a gap
+    shared = track_markers(frames, dataclasses.replace(params, assignment="conflicts")).source[-1]
+    assert shared[first] == frames.n_points - 2 and shared[1 - first] == frames.n_points - 1
+
+
+def test_consensus_keeps_only_what_every_labeling_agrees_on_and_loses_nothing():
+    # ropes hanging as close as their markers, swung fast: the variants go wrong at different frames
+    frames, _, _ = swinging_ropes(18, 4.0, gap_rate=0.5, ghost_rate=20.0, jitter=0.0005, tempo=3.0, spacing=0.12,
+                                  rope_gap=0.12)
+    params = TrackParams()
+    results = [track_markers(frames, variant) for variant in params.consensus_variants()]
+    assert len(results) == 3 and len(TrackParams(consensus=False).consensus_variants()) == 1
+    agreed = agree_on(results, frames)
+    kept = agreed.source >= 0
+    for result in results:
+        np.testing.assert_array_equal(result.source[kept], agreed.source[kept])
+    assert kept.sum() < min((result.source >= 0).sum() for result in results)  # the variants do disagree here
+    # nothing lost: every location is in a trace or unused; the disputed ones are among the unused
+    assert kept.sum() + agreed.unused.n_points == frames.n_points
+    assert len(agreed.disputed) and set(agreed.disputed) <= set(agreed.unused_source)
+    # a disputed location was given to two traces, or its trace got another location in some labeling
+    sources = np.stack([result.source for result in results])
+    for location in agreed.disputed[:20]:
+        variant, frame, column = np.nonzero(sources == location)
+        others = sources[:, frame[0], column[0]]
+        assert len(set(column)) > 1 or len(set(others[others >= 0])) > 1
+    scores = [score_labeling(result.source, frames.labels).accuracy for result in results]
+    assert score_labeling(agreed.source, frames.labels).accuracy >= max(scores)

@@ -92,6 +92,8 @@ def test_track_bad_inputs_give_one_line_and_no_output(tmp_path, run_cli, scene):
         ((empty, "-o", out), "empty"),
         ((tracked, "-o", out), None),
         ((good, "-o", out, "--order", "5"), "order"),
+        ((good, "-o", out, "--adaptive-order", "--order-residual-decay", "0"), "order_residual_decay"),
+        ((good, "-o", out, "--assignment", "greedy"), "assignment"),
         ((good, "-o", out, "--gamma", "0.1", "0.1"), "gamma"),
         ((good, "-o", out, "--rope-ids", "999"), "rope ids"),
         ((good, "-o", tmp_path / "out.txt"), "must end in"),
@@ -119,3 +121,19 @@ def test_track_refuses_a_layer_without_markers(tmp_path, run_cli):
     code, _, err = run_cli("track", layer, "-o", tmp_path / "out.usda", "-q")
     assert code == 2 and "/Capture/Markers" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "out.usda").exists()
+
+
+def test_track_with_adaptive_order_and_conflict_assignment_records_them(tmp_path, run_cli, scene):
+    frames = scene[0]
+    source = markers_layer(tmp_path / "markers.usdc", frames)
+    out = tmp_path / "traces.usdc"
+    code, _, stderr = run_cli("track", source, "-o", out, "-q", "--order", "3", "--adaptive-order",
+                              "--assignment", "conflicts")
+    assert code == 0, stderr
+    assert errors_of(out) == []
+    stage = open_stage(out)
+    recorded = stage.GetRootLayer().customLayerData["nrusd"]["parameters"]["track"]
+    assert recorded["adaptive_order"] is True and recorded["assignment"] == "conflicts"
+    traces = read_traces(stage, TRACES_PATH)
+    unused = read_markers(stage, UNUSED_PATH)
+    assert int((traces.provenance == Provenance.MEASURED).sum()) + unused.n_points == frames.n_points

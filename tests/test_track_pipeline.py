@@ -1,6 +1,8 @@
 """The whole rope chain (3.4, Fig. 3.2): tracking, repair rounds, convergence, reverse time, actor scenes."""
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -88,7 +90,11 @@ def test_simulated_dangling_ropes_struck_by_a_stick():
     truth_ropes = sorted(tuple(r) for r in scene.structure.ropes)
     marker_of = score_labeling(track_markers(scene.frames, params.track).source, scene.frames.labels).marker_of_trace
     assert sorted(tuple(marker_of[r]) for r in result.structure.ropes) == truth_ropes
-    # issue 3 targets 99.9 %; on this rig the stick throws rope tips into the next rope (3.6's
-    # failure case): the chain reaches 99.5-99.9 % depending on the strikes, see tools/bench_track.py
-    assert result.report["labeling"]["accuracy"] >= 0.99
-    assert result.report["labeling_tracker"]["accuracy"] >= 0.99
+    # issue 3 targets 99.9 %. The stick throws rope tips into the next rope (3.6's failure case) and a
+    # single tracker carries such a swap on; the consensus of three (TrackParams.consensus) does not
+    assert result.report["labeling"]["accuracy"] >= 0.999
+    assert result.report["labeling_tracker"]["accuracy"] >= 0.999
+    assert result.report["labeling"]["recall"] >= 0.95
+    single = reconstruct_ropes(scene.frames, dataclasses.replace(
+        params, track=dataclasses.replace(params.track, consensus=False)))
+    assert single.report["labeling"]["accuracy"] < result.report["labeling"]["accuracy"]

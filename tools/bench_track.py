@@ -5,18 +5,26 @@ Speed (default): a 60 s, 100 Hz scene of five ropes x five markers, a
 labeled and repaired by ``reconstruct_ropes``; the same run times a bare
 per-frame baseline (cKDTree of the frame + linear_sum_assignment between
 the previous frame's labels and the frame's points) and reports frames/s
-and the ratio. ``chain_midpoint`` is the chain with the printed
+and the ratio; ``track`` is the plain tracker (3.4.1), ``actor`` the rope
+and actor separation with temporary markers (3.4.5) alone, by default the
+consensus of three trackers (``TrackParams.consensus``); ``*_single`` is
+the same with one tracker (``--no-consensus``). ``chain_midpoint`` is the chain with the printed
 midpoint-displacement gap filler (``--gap-method midpoint``) instead of the
 default constrained one. Single core: run with OMP_NUM_THREADS=1.
 
-``--accuracy``: labeling accuracy on the rigs' scenes and on the real
-ropes of ../shared/data/deform-rope (made unlabeled as in the tests).
+``--accuracy``: labeling accuracy on the rigs' scenes (several seeds,
+``--seeds``) and on the real ropes of ../shared/data/deform-rope (made
+unlabeled as in the tests), with the rope recall: the share of the true
+rope markers' locations kept in their own trace (actor markers excluded),
+for a single tracker and for the default consensus of three
+(``TrackParams.consensus``); ``--adaptive`` compares the same with the
+per-trace adaptive order (up to 3).
 
 ``--failure``: how forward differencing fails with growing accelerations
 (3.6): accuracy and recall against the 99th-percentile acceleration.
 
     OMP_NUM_THREADS=1 python tools/bench_track.py
-    python tools/bench_track.py --accuracy
+    python tools/bench_track.py --accuracy [--seeds 1 2 3] [--duration 10] [--adaptive]
     python tools/bench_track.py --failure
 """
 from __future__ import annotations
@@ -37,7 +45,14 @@ from test_track import real_rope_capture, swinging_ropes  # noqa: E402
 
 from nrusd.repair.gaps import GapParams  # noqa: E402
 from nrusd.capture.model import UnlabeledFrames  # noqa: E402
-from nrusd.track import RopeSelection, TrackParams, match_source, score_labeling, track_markers  # noqa: E402
+from nrusd.track import (  # noqa: E402
+    RopeSelection,
+    TrackParams,
+    match_source,
+    score_labeling,
+    track_markers,
+    track_rope_and_actor,
+)
 from nrusd.track.pipeline import RopeParams, reconstruct_ropes  # noqa: E402
 
 
@@ -77,7 +92,9 @@ def bench_speed(seconds: float, repeats: int) -> None:
     frames = UnlabeledFrames(frames.positions, frames.frame_offsets, frames.meta)
     print(f"scene: {frames.n_frames} frames, {truth.n_markers} markers ({n_rope} rope, {truth.n_markers - n_rope} actor), "
           f"{int((labels < 0).sum())} ghost locations")
-    timings = {"baseline": [], "track": [], "chain": [], "chain_midpoint": []}
+    timings = {"baseline": [], "track": [], "actor": [], "actor_single": [], "chain": [], "chain_single": [],
+               "chain_midpoint": []}
+    single = TrackParams(consensus=False)
     midpoint = RopeParams(gaps=GapParams(method="midpoint"))
     for _ in range(repeats):
         start = time.perf_counter()
@@ -87,8 +104,17 @@ def bench_speed(seconds: float, repeats: int) -> None:
         plain = track_markers(frames)
         timings["track"].append(time.perf_counter() - start)
         start = time.perf_counter()
+        track_rope_and_actor(frames, TrackParams(), selection)
+        timings["actor"].append(time.perf_counter() - start)
+        start = time.perf_counter()
+        track_rope_and_actor(frames, single, selection)
+        timings["actor_single"].append(time.perf_counter() - start)
+        start = time.perf_counter()
         chain = reconstruct_ropes(frames, rope_selection=selection)
         timings["chain"].append(time.perf_counter() - start)
+        start = time.perf_counter()
+        reconstruct_ropes(frames, RopeParams(track=single), rope_selection=selection)
+        timings["chain_single"].append(time.perf_counter() - start)
         start = time.perf_counter()
         reconstruct_ropes(frames, midpoint, rope_selection=selection)
         timings["chain_midpoint"].append(time.perf_counter() - start)
@@ -103,28 +129,52 @@ def bench_speed(seconds: float, repeats: int) -> None:
     print(f"chain rounds {chain.rounds}, converged {chain.report['converged']}")
 
 
-def bench_accuracy(duration: float) -> None:
+def rope_scores(source: np.ndarray, labels: np.ndarray, rope_markers: np.ndarray) -> tuple[float, float]:
+    """(accuracy, rope recall): recall is the share of the true rope markers' locations kept in their own trace."""
+    scores = score_labeling(source, labels)
+    present = source >= 0
+    label = labels[source[present]]
+    trace = np.broadcast_to(np.arange(source.shape[1]), source.shape)[present]
+    correct = (label == scores.marker_of_trace[trace]) & np.isin(label, rope_markers)
+    return scores.accuracy, float(correct.sum() / max(np.isin(labels, rope_markers).sum(), 1))
+
+
+# labelings compared by --accuracy: the single tracker of 3.4.1 and the default consensus of three
+ACCURACY_VARIANTS = {"single": {"consensus": False}, "consensus": {}}
+ADAPTIVE_VARIANTS = {"adaptive": {"consensus": False, "order": 3, "adaptive_order": True},
+                     "adaptive+consensus": {"order": 3, "adaptive_order": True}}
+
+
+def bench_accuracy(duration: float, seeds: list[int], adaptive: bool) -> None:
     from nrusd.capture.rigs import make_scene
 
-    for name, reverse in (("dangling-ropes", False), ("jump-rope", False), ("dropping-rope", False)):
-        scene = make_scene(name, seed=1, duration=duration)
-        selection = None
-        if (scene.rope_of_trace < 0).any():
-            rest = scene.truth.positions[0][scene.rope_of_trace >= 0]
-            selection = RopeSelection(region=tuple(rest.min(0) - 0.05) + tuple(rest.max(0) + 0.05))
-        for order in (2, 3):
-            params = RopeParams(track=TrackParams(stationary_seconds=scene.stationary_frames / scene.rate, order=order))
-            result = reconstruct_ropes(scene.frames, params, rope_selection=selection, reverse=reverse)
-            tracker, chain = result.report["labeling_tracker"], result.report["labeling"]
-            print(f"{name:15s} {duration:4.0f} s order {order}: tracker accuracy {tracker['accuracy']:.5f}, "
-                  f"chain accuracy {chain['accuracy']:.5f} recall {chain['recall']:.4f}, converged {result.report['converged']}")
+    variants = ADAPTIVE_VARIANTS if adaptive else ACCURACY_VARIANTS
+    print("scene           seed  dur  labeling            tracker acc  chain acc  rope recall  converged")
+    for name in ("dangling-ropes", "jump-rope", "dropping-rope"):
+        for seed in seeds:
+            scene = make_scene(name, seed=seed, duration=duration)
+            rope_markers = np.nonzero(scene.rope_of_trace >= 0)[0]
+            selection = None
+            if len(rope_markers) < scene.truth.n_markers:
+                rest = scene.truth.positions[0][rope_markers]
+                selection = RopeSelection(region=tuple(rest.min(0) - 0.05) + tuple(rest.max(0) + 0.05))
+            for label, options in variants.items():
+                track = TrackParams(stationary_seconds=scene.stationary_frames / scene.rate, **options)
+                result = reconstruct_ropes(scene.frames, RopeParams(track=track, gaps=GapParams(method="midpoint")),
+                                           rope_selection=selection)
+                tracker = result.report["labeling_tracker"]["accuracy"]
+                chain, recall = rope_scores(match_source(result.traces, scene.frames), scene.frames.labels, rope_markers)
+                print(f"{name:15s} {seed:4d} {duration:4.0f}  {label:18s}  {tracker:11.5f}  {chain:9.5f}  {recall:11.4f}  "
+                      f"{result.report['converged']}")
     files = sorted((REPO.parent / "shared" / "data" / "deform-rope").glob("DLO*/eval/*.npz"))
     for path in files:
-        frames = real_rope_capture(path)
-        plain = score_labeling(track_markers(frames).source, frames.labels)
-        chain = reconstruct_ropes(frames, RopeParams(gaps=GapParams(method="midpoint"))).report["labeling"]
-        print(f"real {path.parent.parent.name}/{path.name:7s}: plain tracker accuracy {plain.accuracy:.5f} "
-              f"recall {plain.recall:.4f}; chain accuracy {chain['accuracy']:.5f} recall {chain['recall']:.4f}")
+        for seed in seeds:
+            frames = real_rope_capture(path, seed)
+            for label, options in variants.items():
+                params = RopeParams(track=TrackParams(**options), gaps=GapParams(method="midpoint"))
+                chain = reconstruct_ropes(frames, params).report["labeling"]
+                print(f"real {path.parent.parent.name}/{path.name:7s} seed {seed} {label:18s}: chain accuracy "
+                      f"{chain['accuracy']:.5f} recall {chain['recall']:.4f}")
 
 
 def bench_failure() -> None:
@@ -147,10 +197,12 @@ def main() -> int:
     parser.add_argument("--repeats", type=int, default=2, help="timing repeats (the best counts)")
     parser.add_argument("--accuracy", action="store_true", help="accuracy on rigs scenes and real ropes")
     parser.add_argument("--duration", type=float, default=10.0, help="rigs scene length for --accuracy")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3], help="rig and real-rope seeds for --accuracy")
+    parser.add_argument("--adaptive", action="store_true", help="--accuracy with the adaptive order (up to 3)")
     parser.add_argument("--failure", action="store_true", help="accuracy against acceleration")
     args = parser.parse_args()
     if args.accuracy:
-        bench_accuracy(args.duration)
+        bench_accuracy(args.duration, args.seeds, args.adaptive)
     elif args.failure:
         bench_failure()
     else:

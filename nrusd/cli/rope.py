@@ -136,7 +136,7 @@ def run(args: argparse.Namespace) -> int:
     from nrusd.cli.common import progress_bar
     from nrusd.cli.track import read_input_markers, rope_selection_from_args
     from nrusd.errors import ParameterError, require
-    from nrusd.track.pipeline import reconstruct_ropes
+    from nrusd.track.pipeline import n_label_passes, reconstruct_ropes
     from nrusd.usd import LayerProvenance, check_output_path
 
     check_output_path(args.output)
@@ -145,12 +145,13 @@ def run(args: argparse.Namespace) -> int:
     selection = rope_selection_from_args(args)
     user_ropes = load_user_ropes(args.ropes)
     frames = read_input_markers(args.input)
-    n_passes = 2 if selection is None else 1  # without an actor the cloud is tracked twice
+    n_passes = n_label_passes(params.track) if selection is None else len(params.track.consensus_variants())
     with progress_bar(args, n_passes * frames.n_frames, "rope") as bar:
         reconstruction = reconstruct_ropes(frames, params, rope_selection=selection, user_ropes=user_ropes,
                                            reverse=args.reverse, progress=bar.update)
     report = reconstruction.report
-    summary = {key: report[key] for key in ("rounds", "converged", "swaps", "recovered_unused", "unused_left")}
+    summary = {key: report[key]
+               for key in ("rounds", "converged", "swaps", "recovered_unused", "disputed", "unused_left")}
     summary["ropes"] = report["per_round"][-1]["ropes"]
     provenance = LayerProvenance(
         tool="rope",

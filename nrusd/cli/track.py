@@ -9,11 +9,15 @@ HELP = "label raw markers into traces (stationary-prefix clustering + forward di
 DESCRIPTION = """Label the unlabeled markers of /Capture/Markers into traces (dissertation 3.4.1):
 the stationary prefix (about one second, --stationary-seconds) fixes the number
 and rest positions of the markers; every later frame is labeled by
-forward-differencing prediction (--order 1..3) and nearest assignment within
---search-radius, the closest trace keeping a shared location. The rope
+forward-differencing prediction (--order 1..3, or per trace with
+--adaptive-order) and nearest assignment within --search-radius, the closest
+trace keeping a shared location (--assignment conflicts: the traces sharing a
+location share out their neighbourhoods instead). The rope
 structure is then inferred from the prefix and a second pass is steered by it
 (gaps bridged by the rope neighbours, eq. 3.10; no match that stretches a rope,
-eq. 3.4). Locations no trace takes go to /Capture/Unused. The traces get static
+eq. 3.4) -- by default three variants of it (orders 2 and 3, both conflict
+rules), keeping only the samples they agree on (--no-consensus: one).
+Locations no trace takes go to /Capture/Unused. The traces get static
 nrusd:trace:rope and nrusd:trace:orderAlongRope arrays.
 
 With an actor in the scene (3.4.5), select the rope markers at the prefix by
@@ -74,14 +78,14 @@ def run(args: argparse.Namespace) -> int:
     from nrusd.capture.model import Provenance
     from nrusd.cli.common import parameters_from_args, progress_bar
     from nrusd.track import TrackParams, track_rope_and_actor
-    from nrusd.track.pipeline import label_ropes
+    from nrusd.track.pipeline import label_ropes, n_label_passes
     from nrusd.usd import LayerProvenance, check_output_path, write_traces_layer
 
     check_output_path(args.output)
     params = parameters_from_args(TrackParams, args, section="track")
     selection = rope_selection_from_args(args)
     frames = read_input_markers(args.input)
-    n_passes = 2 if selection is None else 1  # label_ropes tracks twice
+    n_passes = n_label_passes(params) if selection is None else len(params.consensus_variants())
     with progress_bar(args, n_passes * frames.n_frames, "track") as bar:
         if selection is None:
             result, structure = label_ropes(frames, params, reverse=args.reverse, progress=bar.update)

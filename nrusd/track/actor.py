@@ -16,7 +16,7 @@ out as traces of their own.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable
 
 import numpy as np
@@ -29,6 +29,7 @@ from nrusd.track.structure import StructuralEstimate, structure_from_rest
 from nrusd.track.tracker import (
     TrackParams,
     TrackResult,
+    agree_sources,
     assemble_result,
     check_trackable,
     in_forward_time,
@@ -118,6 +119,10 @@ def track_rope_and_actor(
 ) -> SeparatedTracks:
     """Track rope markers through noise with temporary markers and the actor's markers as plain traces (3.4.5).
 
+    With ``params.consensus`` the tracking runs for each of
+    :meth:`TrackParams.consensus_variants` and keeps the samples all agree
+    on (:func:`nrusd.track.tracker.agree_sources`).
+
     Parameters
     ----------
     frames : UnlabeledFrames
@@ -142,12 +147,22 @@ def track_rope_and_actor(
     ids = np.arange(clusters.n_traces)
     is_rope = selection.select(ids, clusters.means)
     structure = structure_from_rest(clusters.means, np.nonzero(is_rope)[0], params)
-    model = StructuralEstimate(structure, clusters.n_traces, *direction_weights, emit_temporary=True)
     if progress is not None:
         progress(n_prefix)
-    source, temporary, is_temporary = track_from_prefix(work, params, clusters.source, clusters.means,
-                                                       temporary=model, segments=structure.segments(),
-                                                       progress=progress)
+    runs = [track_from_prefix(work, variant, clusters.source, clusters.means,
+                              temporary=StructuralEstimate(structure, clusters.n_traces, *direction_weights,
+                                                           emit_temporary=True),
+                              segments=structure.segments(), progress=progress)
+            for variant in params.consensus_variants()]
+    source, temporary, is_temporary = runs[0]
+    disputed = np.zeros(0, dtype=np.int64)
+    if len(runs) > 1:
+        source, disputed = agree_sources(np.stack([run[0] for run in runs]), work.n_points)
+        # a rope trace keeps a marker in every frame (3.4.5): where the labelings disagree, the first
+        # one's location stands in as a temporary marker, and the input location stays unused
+        dropped = (source < 0) & (runs[0][0] >= 0) & is_rope[None, :]
+        temporary, is_temporary = temporary.copy(), is_temporary | dropped
+        temporary[dropped] = work.positions[runs[0][0][dropped]]
     rope_columns, actor_columns = np.nonzero(is_rope)[0], np.nonzero(~is_rope)[0]
     results = []
     for mine, theirs in ((rope_columns, actor_columns), (actor_columns, rope_columns)):
@@ -156,7 +171,9 @@ def track_rope_and_actor(
         used_elsewhere[other[other >= 0]] = True
         result = assemble_result(work, source[:, mine], n_prefix, ids=ids[mine], temporary_positions=temporary[:, mine],
                                  is_temporary=is_temporary[:, mine], extra_used=used_elsewhere)
-        results.append(in_forward_time(result, permutation, frames) if reverse else result)
+        result = replace(result, disputed=disputed)
+        results.append(replace(in_forward_time(result, permutation, frames), disputed=permutation[disputed])
+                       if reverse else result)
     column_in_rope = np.full(clusters.n_traces, -1, dtype=np.int64)
     column_in_rope[rope_columns] = np.arange(len(rope_columns))
     rope_structure = RopeStructure(ropes=tuple(column_in_rope[r] for r in structure.ropes),

@@ -74,10 +74,12 @@ def predict_positions(history: np.ndarray, orders: np.ndarray, table: np.ndarray
     if bool((orders == n_history).all()):  # the usual frame: every trace at full order
         return np.tensordot(table[n_history], history, axes=1)
     weights = table[orders]  # (M, S)
-    used = weights != 0.0
-    # zero-weighted slots may hold NaN (no sample that far back); keep them out of the sum
-    terms = np.where(used.T[:, :, None], history, 0.0) * weights.T[:, :, None]
-    predicted = terms.sum(axis=0)
+    if np.isfinite(history).all():  # the tracker's history always is: one contraction
+        predicted = np.einsum("ms,smk->mk", weights, history)
+    else:
+        # zero-weighted slots may hold NaN (no sample that far back); keep them out of the sum
+        predicted = np.where((weights != 0.0).T[:, :, None], history, 0.0)
+        predicted = (predicted * weights.T[:, :, None]).sum(axis=0)
     predicted[orders == 0] = np.nan
     return predicted
 

@@ -15,7 +15,9 @@ dropped), so better swap repair and new additions reshape the fill.
 Tracking runs twice without an actor: a first pass gives traces from
 which the rope structure is inferred (or the user's structure is mapped
 onto), and a second pass is steered by that structure (gap bridging with
-eq. 3.10 and the stretch gate of eq. 3.4, see :func:`track_markers`).
+eq. 3.10 and the stretch gate of eq. 3.4, see :func:`track_markers`) --
+by default three variants of it, keeping only the samples they agree on
+(``TrackParams.consensus``).
 """
 from __future__ import annotations
 
@@ -35,7 +37,15 @@ from nrusd.repair.unused import UnusedParams, add_unused
 from nrusd.rope.structure import RopeStructure
 from nrusd.track.actor import RopeSelection, track_rope_and_actor
 from nrusd.track.structure import infer_rope_structure, structure_from_ids
-from nrusd.track.tracker import TrackParams, TrackResult, match_source, score_labeling, track_markers
+from nrusd.track.tracker import (
+    TrackParams,
+    TrackResult,
+    agree_on,
+    match_source,
+    score_labeling,
+    track_markers,
+    unused_frames,
+)
 
 # Samples a round keeps: what was measured or recovered from the input; fills are redone each round.
 KEPT_CODES = (Provenance.MEASURED, Provenance.SWAPPED, Provenance.RECOVERED_UNUSED)
@@ -109,6 +119,18 @@ class RopeReconstruction:
     report: dict
 
 
+def merge_frames(a: UnlabeledFrames, b: UnlabeledFrames) -> UnlabeledFrames:
+    """The locations of two captures of the same frames together, frame by frame (``a``'s first)."""
+    if b.n_points == 0:
+        return a
+    frame = np.concatenate([a.frame_of_point(), b.frame_of_point()])
+    order = np.argsort(frame, kind="stable")
+    labels = None if a.labels is None or b.labels is None else np.concatenate([a.labels, b.labels])[order]
+    counts = np.bincount(frame, minlength=a.n_frames)
+    return UnlabeledFrames(np.concatenate([a.positions, b.positions])[order], np.concatenate([[0], np.cumsum(counts)]),
+                           a.meta, labels=labels)
+
+
 def _drop_fills(traces: LabeledTraces) -> LabeledTraces:
     """The traces with only measured and recovered samples; synthesized ones become gaps again."""
     keep = np.isin(traces.provenance, KEPT_CODES)
@@ -178,7 +200,11 @@ def label_ropes(
     reverse: bool = False,
     progress: Callable[[int], None] | None = None,
 ) -> tuple[TrackResult, RopeStructure]:
-    """Label a rope scene twice: plainly (3.4.1), then steered by the rope structure found from it.
+    """Label a rope scene plainly (3.4.1), then steered by the rope structure found from it.
+
+    With ``params.consensus`` the steered pass runs for each of
+    :meth:`TrackParams.consensus_variants` and keeps the samples they agree
+    on (:func:`nrusd.track.tracker.agree_on`).
 
     Parameters
     ----------
@@ -201,8 +227,14 @@ def label_ropes(
                                        rest_lengths=user_ropes.get("rest_lengths"), at_end=reverse)
     else:
         structure = infer_rope_structure(first.traces, first.stationary_frames, params, at_end=reverse)
-    steered = track_markers(frames, params, reverse=reverse, structure=structure, progress=progress)
-    return steered, structure
+    steered = [track_markers(frames, variant, reverse=reverse, structure=structure, progress=progress)
+               for variant in params.consensus_variants()]
+    return (steered[0] if len(steered) == 1 else agree_on(steered, frames)), structure
+
+
+def n_label_passes(params: TrackParams) -> int:
+    """How many times :func:`label_ropes` tracks the whole capture (for progress bars)."""
+    return 1 + len(params.consensus_variants())
 
 
 def _label_traces(frames, params, rope_selection, user_ropes, reverse, progress):
@@ -252,7 +284,12 @@ def reconstruct_ropes(
     # 3.4.5: temporary markers only carry the segmentation through noise; the rope itself
     # is then rebuilt by repairing swaps and gaps and adding unused data
     traces = _drop_fills(tracked.traces)
-    unused = tracked.unused
+    # Locations the consensus trackers contradict each other on stay out of 3.4.4: added back by
+    # nearest neighbour they repeat the ambiguity that split the trackers (measured on the real
+    # rope DLO1/62: 94 of the 301 locations 3.4.4 added back went to the wrong trace)
+    is_disputed = np.isin(tracked.unused_source, tracked.disputed)
+    unused, _ = unused_frames(tracked.unused, is_disputed)
+    disputed, _ = unused_frames(tracked.unused, ~is_disputed)
     rounds_report, n_swaps, n_recovered = [], 0, 0
     checks, rounds = [], 0
     for rounds in range(1, params.max_rounds + 1):
@@ -263,7 +300,7 @@ def reconstruct_ropes(
         unused = remaining if remaining is not None else unused
         kept = traces
         traces = fill_gaps(traces, structure, params.gaps)
-        checks = check_ropes(traces, unused, structure, params)
+        checks = check_ropes(traces, merge_frames(unused, disputed), structure, params)
         added = n_before - unused.n_points
         n_swaps += swap_report.n_swaps
         n_recovered += added
@@ -274,6 +311,7 @@ def reconstruct_ropes(
         if all(row["converged"] for row in checks) or unchanged or rounds == params.max_rounds:
             break
         traces = _drop_fills(traces)
+    unused = merge_frames(unused, disputed)
     converged = np.array([row["converged"] for row in checks], dtype=bool)
     report = {
         "rounds": rounds,
@@ -283,6 +321,7 @@ def reconstruct_ropes(
         "n_actor_markers": 0 if actor is None else int(actor.traces.n_markers),
         "swaps": n_swaps,
         "recovered_unused": n_recovered,
+        "disputed": int(disputed.n_points),
         "unused_left": int(unused.n_points),
         "converged": converged.tolist(),
         "per_round": rounds_report,

@@ -38,8 +38,13 @@ def rest_positions(traces: LabeledTraces, stationary_frames: int, *, at_end: boo
     return np.where(counts[:, None] > 0, total / np.maximum(counts, 1)[:, None], np.nan)
 
 
-def order_along_rope(rest: np.ndarray) -> np.ndarray:
+def order_along_rope(rest: np.ndarray, hang_weight: float = 1.0) -> np.ndarray:
     """Order of ``rest (K, 3)`` marker positions along one rope by a minimum spanning path.
+
+    ``hang_weight`` scales vertical distances as in :func:`group_ropes`: a
+    rope hanging in a U (3.3, the jump rope on its hooks) has arms about as
+    far apart as its markers; unweighted, its spanning tree branches across
+    them and the walk jumps back and forth between the arms.
 
     Returns
     -------
@@ -48,7 +53,7 @@ def order_along_rope(rest: np.ndarray) -> np.ndarray:
     """
     if len(rest) <= 2:
         return np.argsort(-rest[:, UP_AXIS], kind="stable")
-    distances = squareform(pdist(rest))
+    distances = squareform(pdist(rest * np.where(np.arange(3) == UP_AXIS, hang_weight, 1.0)))
     # coincident markers would vanish from a sparse graph; a tiny floor keeps every edge
     tree = minimum_spanning_tree(np.maximum(distances, 1e-12))
     tree = tree + tree.T
@@ -96,7 +101,7 @@ def structure_from_rest(rest: np.ndarray, columns: np.ndarray, params) -> RopeSt
     ropes = []
     for g in np.unique(group):
         members = np.nonzero(group == g)[0]
-        ropes.append(columns[members[order_along_rope(points[members])]])
+        ropes.append(columns[members[order_along_rope(points[members], params.hang_weight)]])
     ropes.sort(key=lambda rope: (round(float(rest[rope[0], 0]), 4), round(float(rest[rope[0], 2]), 4), int(rope[0])))
     return RopeStructure.from_positions(ropes, rest)
 

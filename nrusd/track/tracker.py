@@ -4,10 +4,17 @@ After the stationary prefix has fixed the number and rest positions of the
 markers (:mod:`nrusd.track.clustering`), every later frame is labeled by
 predicting each trace's location with forward differencing of order ``s``
 (eq. 3.1-3.2, :mod:`nrusd.track.forward_difference`), searching the
-neighbourhood of the prediction with a KD-tree, and assigning the nearest
-provisional location. A location claimed by several traces stays with the
-closest trace; the others get a gap. Locations no trace takes are unused
-data (3.4.4 may add them back later).
+neighbourhood of the prediction (a distance matrix, or a KD-tree for large
+frames), and assigning the nearest provisional location. A location
+claimed by several traces stays with the closest trace; the others get a
+gap. Locations no trace takes are unused data (3.4.4 may add them back later).
+
+Two options go beyond the seed and are off by default, because on the
+rigs they do not beat it (``tools/bench_track.py --accuracy``):
+``adaptive_order`` picks per trace and frame the order 1..s whose recent
+predictions erred least, and ``assignment="conflicts"`` lets the traces
+that claim a shared location share out their neighbourhoods by a Hungarian
+assignment among themselves, instead of giving all but the closest a gap.
 
 Given the rope structure (from a first pass, :func:`nrusd.track.pipeline.label_ropes`),
 the second round goes beyond the seed, using only the seed's own
@@ -20,7 +27,8 @@ A trace found again restarts its differences from that sample.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import functools
+from dataclasses import dataclass, field, replace
 from typing import Callable, Protocol
 
 import numpy as np
@@ -34,7 +42,7 @@ from nrusd.track.clustering import cluster_stationary_prefix, keep_closest
 from nrusd.track.forward_difference import MAX_ORDER, predict_positions, weight_table
 from nrusd.track.structure import StructuralEstimate
 
-ASSIGNMENTS = ("nearest", "optimal")
+ASSIGNMENTS = ("nearest", "conflicts", "optimal")
 # Beyond two frames of dead reckoning an acceleration term only amplifies the
 # jitter of the last samples, so a trace in a gap extrapolates at most its velocity.
 COAST_ORDER = 2
@@ -52,7 +60,14 @@ class TrackParams:
         metadata={"help": "3.4.1 minPoints: locations a prefix trace needs to be kept; 0 = a quarter of the prefix"})
     order: int = field(
         default=2,  # eq. 3.1-3.2 s; 2 = constant velocity, the most robust to jitter at 100 Hz
-        metadata={"help": "eq. 3.1-3.2: forward-differencing order s (1 hold, 2 velocity, 3 acceleration)"})
+        metadata={"help": "eq. 3.1-3.2: forward-differencing order s (1 hold, 2 velocity, 3 acceleration); "
+                          "with adaptive_order the highest order a trace may use"})
+    adaptive_order: bool = field(
+        default=False,  # 3.4.1 fixes s per session; per-trace choice is an extension (see order_residual_decay)
+        metadata={"help": "choose per trace and frame the order 1..order whose recent predictions erred least"})
+    order_residual_decay: float = field(
+        default=0.3,  # newest residual's weight: the mean spans about the last 3 frames (30 ms at 100 Hz)
+        metadata={"help": "with adaptive_order: weight of the newest squared prediction residual in the running mean"})
     search_radius: float = field(
         default=0.04,  # Fig. 3.3 neighbourhood of D_j^i, m; half the ~8 cm marker spacing of a rope
         metadata={"help": "Fig. 3.3: radius of the neighbourhood searched around a predicted location, metres"})
@@ -66,8 +81,14 @@ class TrackParams:
         default=1.0,  # 3.4.1: "stationary for approximately one second"
         metadata={"help": "3.4.1: length of the stationary prefix, seconds"})
     assignment: str = field(
-        default="nearest",  # Fig. 3.3; "optimal" is a Hungarian assignment on the same neighbourhoods
-        metadata={"help": "nearest (Fig. 3.3 rule, the seed's) or optimal (Hungarian assignment)"})
+        default="nearest",  # Fig. 3.3; measured best on the dangling-ropes rig (tools/bench_track.py)
+        metadata={"help": "nearest (Fig. 3.3 rule, the seed's: a shared location stays with the closest trace), "
+                          "conflicts (the traces sharing a location share out their neighbourhoods by a "
+                          "Hungarian assignment) or optimal (Hungarian assignment of all traces)"})
+    consensus: bool = field(
+        default=True,  # extension, see agree_on; 14 dangling-ropes runs: accuracy 98.45 % -> 99.86 %, recall 86 -> 79 %
+        metadata={"help": "steered pass (3.4): label with three variants of the second round and keep only the "
+                          "samples they agree on; the others become unused data for 3.4.4"})
     bridge_gaps: bool = field(
         default=False,  # eq. 3.10 for every rope trace in a gap: more recall, but measured less accurate on the rigs
         metadata={"help": "steer the search for a marker in a gap by its rope neighbours (eq. 3.10)"})
@@ -91,6 +112,8 @@ class TrackParams:
         object.__setattr__(self, "gamma", gamma)
         require(self.min_points >= 0, ParameterError, f"min_points must be >= 0, got {self.min_points}")
         require(1 <= self.order <= MAX_ORDER, ParameterError, f"order must be 1..{MAX_ORDER}, got {self.order}")
+        require(np.isfinite(self.order_residual_decay) and 0 < self.order_residual_decay <= 1, ParameterError,
+                f"order_residual_decay must be in (0, 1], got {self.order_residual_decay}")
         require(np.isfinite(self.search_radius) and self.search_radius > 0, ParameterError,
                 f"search_radius must be a positive length, got {self.search_radius}")
         require(np.isfinite(self.gap_radius_growth) and self.gap_radius_growth >= 0, ParameterError,
@@ -107,6 +130,20 @@ class TrackParams:
         require(self.n_ropes >= 0, ParameterError, f"n_ropes must be >= 0, got {self.n_ropes}")
         require(np.isfinite(self.rope_link_distance) and self.rope_link_distance > 0, ParameterError,
                 f"rope_link_distance must be a positive length, got {self.rope_link_distance}")
+
+    def consensus_variants(self) -> tuple[TrackParams, ...]:
+        """The parameter sets whose labelings :func:`agree_on` combines (just ``self`` without ``consensus``).
+
+        ``self``, the same with the neighbouring order (3 for 2, else 2) and
+        the same with the other conflict rule (``conflicts`` for ``nearest``,
+        else ``nearest``): variants whose rare wrong choices (3.6) fall on
+        different frames.
+        """
+        if not self.consensus:
+            return (self,)
+        other_order = 3 if self.order == 2 else 2
+        other_rule = "conflicts" if self.assignment == "nearest" else "nearest"
+        return (self, replace(self, order=other_order), replace(self, assignment=other_rule))
 
     def stationary_frame_count(self, rate: float, n_frames: int) -> int:
         """Frames in the stationary prefix at ``rate`` Hz, at least 1 and at most ``n_frames``."""
@@ -140,6 +177,9 @@ class TrackResult:
         Index into the input ``frames.positions`` of every unused location.
     reverse : bool
         The session was processed in reverse time (3.5): the prefix is the last frames.
+    disputed : (D,) int64
+        Indices into the input of unused locations that :func:`agree_on`'s
+        labelings contradict each other on (a subset of ``unused_source``).
     """
 
     traces: LabeledTraces
@@ -148,6 +188,7 @@ class TrackResult:
     source: np.ndarray
     unused_source: np.ndarray
     reverse: bool = False
+    disputed: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
 
     @property
     def stationary_slice(self) -> slice:
@@ -180,6 +221,7 @@ class _TrackState:
     n_history: np.ndarray  # (M,) int: how many history rows hold a location
     gap_length: np.ndarray  # (M,) int: frames since the last measured location
     n_temporary: np.ndarray  # (M,) int: consecutive temporary markers (3.4.5)
+    residual: np.ndarray | None = None  # (S, M): running mean squared miss of the order-(s + 1) prediction, m^2
 
 
 def reverse_frames(frames: UnlabeledFrames) -> tuple[UnlabeledFrames, np.ndarray]:
@@ -208,43 +250,151 @@ def unused_frames(frames: UnlabeledFrames, is_used: np.ndarray) -> tuple[Unlabel
     return unused, index
 
 
-def _match_nearest(tree: cKDTree, locations: np.ndarray, predicted: np.ndarray, radius: np.ndarray,
-                   candidates: np.ndarray | None = None, taken: np.ndarray | None = None):
-    """Fig. 3.3: each candidate trace takes its nearest location within its radius; conflicts go to the closest.
+def _predict_adaptive(state: _TrackState, table: np.ndarray, max_coast_frames: int):
+    """Every order's prediction (eq. 3.1-3.2) and, per trace, that of the order that erred least lately.
 
-    ``tree`` holds the frame's ``locations``; ``candidates`` (default all
-    traces) are the traces that search; locations already ``taken`` are skipped.
-    Returns (trace indices, location indices) of the matches.
+    An extension of 3.4.1, where one order ``s`` serves the whole session: a
+    rope hanging still is best held (order 1), a swinging one extrapolated
+    (order 2), a struck one needs its acceleration (order 3) -- and in one
+    session each marker passes through all three. The order whose running
+    mean squared miss (``state.residual``) is smallest is used; orders
+    beyond a trace's history, beyond :data:`COAST_ORDER` in a gap, and any
+    but 1 after ``max_coast_frames`` of gap are not eligible; ties go to the higher order.
+
+    Returns
+    -------
+    candidates : (S, M, 3) float64
+        ``candidates[s - 1]`` is the order-``s`` prediction (eq. 3.1-3.2).
+    predicted : (M, 3) float64
+        The chosen prediction of every trace.
     """
-    n_locations = len(locations)
-    if candidates is not None:
-        predicted, radius = predicted[candidates], radius[candidates]
-    bound = float(radius.max())
-    if taken is None:
-        distance, nearest = tree.query(predicted, distance_upper_bound=bound)
-    else:
+    n_orders, n_traces = state.residual.shape
+    candidates = np.einsum("sw,wmk->smk", table[1:], state.history)
+    limit = np.minimum(state.n_history, n_orders)
+    coasting = state.gap_length > 0
+    limit[coasting] = np.minimum(limit[coasting], COAST_ORDER)
+    limit[state.gap_length > max_coast_frames] = 1
+    eligible = np.arange(1, n_orders + 1)[:, None] <= limit[None, :]
+    # ties go to the higher order: every order predicts alike for a still marker, and
+    # at the onset of motion (equal misses so far) the higher order follows it sooner
+    orders = n_orders - np.argmin(np.where(eligible, state.residual, np.inf)[::-1], axis=0)
+    return candidates, candidates[orders - 1, np.arange(n_traces)]
+
+
+def _update_residuals(state: _TrackState, candidates: np.ndarray, current: np.ndarray, matched: np.ndarray,
+                      decay: float) -> None:
+    """Fold this frame's miss of every order's prediction into ``state.residual``, in place.
+
+    Only traces found in this frame and the previous one count: across a gap
+    the history holds predictions, and their miss says nothing about the order.
+    """
+    followed = matched & (state.gap_length == 0)
+    if not followed.any():
+        return
+    miss = candidates[:, followed] - current[None, followed]
+    valid = np.arange(1, len(candidates) + 1)[:, None] <= state.n_history[None, followed]
+    old = state.residual[:, followed]
+    state.residual[:, followed] = np.where(valid, (1 - decay) * old + decay * np.einsum("smk,smk->sm", miss, miss), old)
+
+
+class FrameLocations:
+    """One frame's locations, searched for the nearest free one to each prediction (Fig. 3.3 neighbourhoods).
+
+    A frame of a rope session holds tens of locations: a distance matrix
+    against the predictions costs less than building a KD-tree, so frames
+    with up to :attr:`DENSE_PAIRS` trace-location pairs are searched densely
+    and larger ones with ``scipy.spatial.cKDTree``.
+    """
+
+    # measured, build + one query: 23 vs 49 us at 55 traces x 60 locations, 211 vs 237 us at 200 x 200,
+    # 713 vs 266 us at 300 x 300 (one core, Dec 2026)
+    DENSE_PAIRS = 40_000
+
+    def __init__(self, locations: np.ndarray, n_traces: int) -> None:
+        self.locations = locations
+        self.tree = None
+        if len(locations) * n_traces > self.DENSE_PAIRS:
+            # one leaf, no balancing: the fastest tree to build for one query round
+            self.tree = cKDTree(locations, leafsize=64, balanced_tree=False, compact_nodes=False)
+        else:
+            self.squared = np.einsum("ij,ij->i", locations, locations)
+
+    def nearest(self, predicted: np.ndarray, bound: float, taken: np.ndarray | None = None):
+        """(distance, index) of the nearest location not ``taken`` to each of ``predicted (Q, 3)``.
+
+        Where none lies within ``bound`` metres the distance is inf and the
+        index ``len(locations)``, as ``cKDTree.query`` reports it.
+        """
+        n_locations = len(self.locations)
+        if self.tree is None:
+            squared = (np.einsum("ij,ij->i", predicted, predicted)[:, None] + self.squared[None, :]
+                       - 2.0 * predicted @ self.locations.T)
+            if taken is not None:
+                squared[:, taken] = np.inf
+            nearest = np.argmin(squared, axis=1)
+            distance = np.sqrt(np.maximum(squared[np.arange(len(predicted)), nearest], 0.0))
+            outside = ~(distance <= bound)
+            distance[outside], nearest[outside] = np.inf, n_locations
+            return distance, nearest
+        if taken is None:
+            return self.tree.query(predicted, distance_upper_bound=bound)
         k = min(4, n_locations)  # the nearest free location is among the few nearest
-        distance, nearest = tree.query(predicted, k=k, distance_upper_bound=bound)
+        distance, nearest = self.tree.query(predicted, k=k, distance_upper_bound=bound)
         distance, nearest = distance.reshape(len(predicted), k), nearest.reshape(len(predicted), k)
         free = nearest < n_locations
         free[free] = ~taken[nearest[free]]
         first = np.argmax(free, axis=1)
         rows = np.arange(len(predicted))
-        distance = np.where(free[rows, first], distance[rows, first], np.inf)
-        nearest = nearest[rows, first]
+        found = free[rows, first]
+        return np.where(found, distance[rows, first], np.inf), np.where(found, nearest[rows, first], n_locations)
+
+
+def _match_nearest(frame: FrameLocations, predicted: np.ndarray, radius: np.ndarray,
+                   candidates: np.ndarray | None = None, taken: np.ndarray | None = None, resolve: bool = False):
+    """Fig. 3.3: each candidate trace takes its nearest location within its radius; conflicts go to the closest.
+
+    ``candidates`` (default all traces) are the traces that search;
+    locations already ``taken`` are skipped. With ``resolve`` (``assignment
+    = "conflicts"``, an extension of Fig. 3.3) a trace that loses a shared
+    location may still take another one in its neighbourhood: the traces
+    claiming shared locations are given the locations within their radii
+    that no other trace claims by a minimum-total-distance (Hungarian)
+    assignment among themselves only.
+    Returns (trace indices, location indices) of the matches.
+    """
+    if candidates is not None:
+        predicted, radius = predicted[candidates], radius[candidates]
+    distance, nearest = frame.nearest(predicted, float(radius.max()), taken)
     ok = distance <= radius
     trace_index = np.nonzero(ok)[0] if candidates is None else candidates[ok]
     point_index, distance = nearest[ok], distance[ok]
-    if np.bincount(point_index, minlength=1).max(initial=0) <= 1:
+    claims = np.bincount(point_index, minlength=1)
+    if claims.max(initial=0) <= 1:
         return trace_index, point_index  # no location claimed twice (the usual frame)
-    keep = keep_closest(point_index, distance)
-    return trace_index[keep], point_index[keep]
+    if not resolve:
+        keep = keep_closest(point_index, distance)
+        return trace_index[keep], point_index[keep]
+    shared = claims[point_index] > 1
+    alone = np.zeros(len(frame.locations), dtype=bool)
+    alone[point_index[~shared]] = True
+    if taken is not None:
+        alone |= taken
+    rivals = trace_index[shared]
+    rival_radius = radius[ok][shared]
+    cost = np.linalg.norm(frame.locations[None, :, :] - (predicted[ok][shared])[:, None, :], axis=2)
+    allowed = (cost <= rival_radius[:, None]) & ~alone[None, :]
+    # a disallowed pair costs more than any set of allowed ones, so it is chosen only when forced (and then dropped)
+    rows, cols = linear_sum_assignment(np.where(allowed, cost, 1.0 + cost[allowed].sum()))
+    good = allowed[rows, cols]
+    return (np.concatenate([trace_index[~shared], rivals[rows[good]]]),
+            np.concatenate([point_index[~shared], cols[good]]))
 
 
-def _match_optimal(tree: cKDTree, locations: np.ndarray, predicted: np.ndarray, radius: np.ndarray,
+def _match_optimal(frame: FrameLocations, predicted: np.ndarray, radius: np.ndarray,
                    candidates: np.ndarray | None = None, taken: np.ndarray | None = None):
     """Minimum-total-distance one-to-one assignment within the same neighbourhoods (Hungarian)."""
     candidates = np.arange(len(predicted)) if candidates is None else candidates
+    locations = frame.locations
     cost = np.linalg.norm(predicted[candidates, None, :] - locations[None, :, :], axis=2)
     allowed = cost <= radius[candidates, None]
     if taken is not None:
@@ -352,9 +502,11 @@ def track_from_prefix(
         row = initial_source[max(n_prefix - w, 0)]
         history[w - 1] = np.where((row >= 0)[:, None], frames.positions[np.maximum(row, 0)], initial_means)
     state = _TrackState(history=history, n_history=np.full(n_traces, order), gap_length=np.zeros(n_traces, np.int64),
-                        n_temporary=np.zeros(n_traces, np.int64))
+                        n_temporary=np.zeros(n_traces, np.int64),
+                        residual=np.zeros((order, n_traces)) if params.adaptive_order else None)
     table = weight_table(order)
-    match = _match_nearest if params.assignment == "nearest" else _match_optimal
+    match = {"nearest": _match_nearest, "optimal": _match_optimal,
+             "conflicts": functools.partial(_match_nearest, resolve=True)}[params.assignment]
     enabled = temporary.enabled if temporary is not None else np.zeros(n_traces, dtype=bool)
     gate = None
     if segments is not None and len(segments[0]) and params.stretch_gate > 0:
@@ -368,7 +520,10 @@ def track_from_prefix(
         lo, hi = offsets[i], offsets[i + 1]
         locations = positions[lo:hi]
         gap_length = state.gap_length
-        if gap_length.any() or (state.n_history < order).any():
+        if state.residual is not None:
+            candidates, predicted = _predict_adaptive(state, table, params.max_coast_frames)
+            radius = base_radius + growth * np.minimum(gap_length, params.max_coast_frames)
+        elif gap_length.any() or (state.n_history < order).any():
             orders = np.minimum(state.n_history, order)
             coasting = gap_length > 0
             orders[coasting] = np.minimum(orders[coasting], COAST_ORDER)
@@ -379,11 +534,10 @@ def track_from_prefix(
             predicted = np.tensordot(full_weights, state.history, axes=1)
             radius = base_radius
         point_of = np.full(n_traces, -1, dtype=np.int64)  # this frame's location of each trace
-        tree = None
+        frame = None
         if hi > lo:
-            # a frame holds tens of locations: one leaf, no balancing, is the fastest tree to build
-            tree = cKDTree(locations, leafsize=64, balanced_tree=False, compact_nodes=False)
-            trace_index, point_index = match(tree, locations, predicted, radius)
+            frame = FrameLocations(locations, n_traces)
+            trace_index, point_index = match(frame, predicted, radius)
             point_of[trace_index] = point_index
             if gate is not None:
                 _drop_stretched(point_of, locations, predicted, *gate)
@@ -409,10 +563,10 @@ def track_from_prefix(
                 # a blend close to V would only repeat the search that failed
                 moved = np.einsum("ij,ij->i", blend - predicted[rows], blend - predicted[rows]) > (0.25 * radius[rows]) ** 2
                 retry = rows[moved]
-                if tree is not None and len(retry):
+                if frame is not None and len(retry):
                     taken = np.zeros(hi - lo, dtype=bool)
                     taken[point_of[matched]] = True
-                    trace_index, point_index = match(tree, locations, next_history, radius, retry, taken)
+                    trace_index, point_index = match(frame, next_history, radius, retry, taken)
                     point_of[trace_index] = point_index
                     if gate is not None:
                         _drop_stretched(point_of, locations, next_history, *gate, only=trace_index)
@@ -427,6 +581,8 @@ def track_from_prefix(
         if temporary is not None:
             temporary.observe(current, matched)
         source[i, matched] = lo + point_of[matched]
+        if state.residual is not None:
+            _update_residuals(state, candidates, current, matched, params.order_residual_decay)
         state.n_temporary[matched] = 0
         state.history[1:] = state.history[:-1]
         state.history[0] = next_history
@@ -468,6 +624,73 @@ def assemble_result(
     traces = LabeledTraces(positions=positions, provenance=provenance, meta=frames.meta, ids=ids)
     return TrackResult(traces=traces, unused=unused, stationary_frames=n_prefix, source=source,
                        unused_source=unused_source)
+
+
+def _contradicted(sources: np.ndarray, n_points: int) -> np.ndarray:
+    """Input locations that labelings ``sources (V, F, M)`` contradict each other on.
+
+    A location is contradicted when two labelings give it to different
+    traces, or give its trace a different location in that frame; a
+    labeling that leaves the trace a gap there does not contradict.
+    """
+    present = sources >= 0
+    highest = sources.max(axis=0)
+    lowest = np.where(present, sources, n_points).min(axis=0)
+    split = (highest >= 0) & (lowest != highest)  # (F, M): two labelings, two locations
+    contradicted = np.zeros(n_points, dtype=bool)
+    contradicted[sources[present & split[None]]] = True
+    variant, frame, column = np.nonzero(present)
+    location = sources[variant, frame, column]
+    first_trace = np.full(n_points, -1, dtype=np.int64)
+    first_trace[location[::-1]] = column[::-1]  # the trace the first labeling to take it gave it to
+    contradicted[location[first_trace[location] != column]] = True
+    return np.nonzero(contradicted)[0]
+
+
+def agree_on(results: list[TrackResult], frames: UnlabeledFrames) -> TrackResult:
+    """The labeling that every one of ``results`` (of the same ``frames``, same prefix) gives.
+
+    A deliberate extension of 3.4.1: a forward-differencing tracker goes
+    wrong where markers pass close or a lost trace is found again (3.6),
+    and a wrong choice carries on as a swap for many frames. Trackers that
+    differ in prediction order or conflict rule make such choices at
+    different frames, so a sample all of them give to the same trace is
+    rarely wrong; a location they disagree on is left to the unused data,
+    which 3.4.4 adds back where the rope structure supports it.
+
+    Parameters
+    ----------
+    results : list of TrackResult
+        Labelings of ``frames`` whose prefix clusters (trace columns) are the same.
+    frames : UnlabeledFrames
+        The capture, in forward time.
+
+    Returns
+    -------
+    TrackResult
+        Measured samples only where all ``results`` agree; every other
+        location is unused, and those they contradict each other on are ``disputed``.
+    """
+    require(len({result.source.shape for result in results}) == 1, ParameterError,
+            "labelings to combine must follow the same prefix traces")
+    source, disputed = agree_sources(np.stack([result.source for result in results]), frames.n_points)
+    first = results[0]
+    return replace(assemble_result(frames, source, first.stationary_frames), reverse=first.reverse, disputed=disputed)
+
+
+def agree_sources(sources: np.ndarray, n_points: int) -> tuple[np.ndarray, np.ndarray]:
+    """The samples all labelings ``sources (V, F, M)`` share, and the locations they contradict each other on.
+
+    Returns
+    -------
+    source : (F, M) int64
+        ``sources[0]`` where every labeling gives the same location, -1 elsewhere.
+    disputed : (D,) int64
+        Indices (< ``n_points``) of locations two labelings give to different
+        traces, or whose trace another labeling gives another location.
+    """
+    source = np.where((sources == sources[0]).all(axis=0), sources[0], -1)
+    return source, _contradicted(sources, n_points)
 
 
 def in_forward_time(result: TrackResult, permutation: np.ndarray, frames: UnlabeledFrames) -> TrackResult:
