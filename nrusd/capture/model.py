@@ -67,10 +67,6 @@ class CaptureMeta:
             f"capture rate must be a positive number of frames per second, got {self.rate!r}",
         )
 
-    def with_conversion(self, sentence: str) -> CaptureMeta:
-        """A copy that also records ``sentence`` among the conversions."""
-        return dataclasses.replace(self, conversions=self.conversions + (sentence,))
-
 
 def _check_positions(positions: np.ndarray, what: str, allow_nan: bool) -> None:
     finite = np.isfinite(positions)

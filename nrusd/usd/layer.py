@@ -172,11 +172,6 @@ def open_stage(path: str | os.PathLike) -> Usd.Stage:
     return stage
 
 
-def frame_range(stage: Usd.Stage) -> tuple[int, int]:
-    """(start, end) time codes of a stage as ints, end inclusive."""
-    return int(round(stage.GetStartTimeCode())), int(round(stage.GetEndTimeCode()))
-
-
 def get_prim(stage: Usd.Stage, prim_path: str, type_name: str | None = None) -> Usd.Prim:
     """The prim at ``prim_path``; a LayerContentError naming file and prim if absent or mistyped."""
     prim = stage.GetPrimAtPath(prim_path)
