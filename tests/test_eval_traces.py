@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from nrusd.capture.model import LabeledTraces, Provenance
+from nrusd.capture.model import LabeledTraces
 from nrusd.eval.traces import evaluate_traces
 from nrusd.repair.gaps import fill_gaps
 from nrusd.usd import LayerProvenance, write_traces_layer

@@ -70,6 +70,7 @@ def test_unlabeled_is_the_default_and_writes_no_traces(tmp_path, run_cli):
     code, _, stderr = run_cli("ingest", source, "-o", tmp_path / "take.usdc")
     assert code == 0, stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == ["take.c3d", "take.usdc"]
+    assert_layer_holds(tmp_path / "take.usdc", read_capture(source))
 
 
 def test_single_frame_is_a_valid_capture(tmp_path, run_cli):
@@ -77,6 +78,7 @@ def test_single_frame_is_a_valid_capture(tmp_path, run_cli):
     code, _, stderr = run_cli("ingest", source, "-o", tmp_path / "one.usd")
     assert code == 0, stderr
     assert read_markers(open_stage(tmp_path / "one.usd"), MARKERS_PATH).n_frames == 1
+    assert_layer_holds(tmp_path / "one.usd", read_capture(source))
 
 
 @pytest.mark.parametrize("suffix", [".usd", ".usda"])
@@ -138,6 +140,7 @@ def test_truncated_trc_reads_with_a_warning_when_allowed(tmp_path, run_cli):
     assert code == 0, stderr
     assert "WARNING: file is truncated (the header declares 50 frames, the file holds 30)" in stderr
     assert read_markers(open_stage(tmp_path / "cut.usd"), MARKERS_PATH).n_frames == 30
+    assert_layer_holds(tmp_path / "cut.usd", read_capture(source, allow_truncated=True))
 
 
 @pytest.mark.parametrize("name", REAL_SAMPLES)

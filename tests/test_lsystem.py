@@ -190,6 +190,16 @@ def test_bad_parameters_name_the_parameter():
             LSystemParams(**{name: value})
 
 
+def test_bad_leaf_and_sapling_parameters_name_the_field_and_value():
+    from nrusd.tree.leaves import LeafParams
+    from nrusd.tree.procedural import ProceduralTreeParams
+
+    for params, name, value in ((LeafParams, "leaf_angle", 120.0), (LeafParams, "leaf_size", 0.0),
+                                (ProceduralTreeParams, "n_levels", 4), (ProceduralTreeParams, "node_spacing", 5.0)):
+        with pytest.raises(ParameterError, match=f"{name} = {value!r} is out of range"):
+            params(**{name: value})
+
+
 def test_default_hemisphere_is_uniform_over_the_surface():
     hemisphere = default_hemisphere(LSystemParams(n_elevation=3, n_azimuth=4))
     edges = np.linspace(0, np.pi / 2, 4)

@@ -1,6 +1,7 @@
 """Capture readers: round trips against known truth, conversions, streaming, and every real file in ../shared/data."""
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -8,7 +9,13 @@ import pytest
 
 from nrusd.capture.c3d import write_c3d
 from nrusd.capture.model import CaptureMeta, LabeledTraces, traces_from_labeled_frames
-from nrusd.capture.readers import FORMATS, CaptureStream, detect_format, read_capture
+from nrusd.capture.readers import (
+    FORMATS,
+    CaptureStream,
+    detect_format,
+    file_traces,
+    read_capture,
+)
 from nrusd.capture.trc import write_trc
 from nrusd.capture.units import from_y_up, guess_unit, to_y_up
 from nrusd.errors import CaptureContentError, CaptureFormatError, NrusdError
@@ -119,6 +126,19 @@ def test_streaming_in_chunks_gives_the_whole_read(tmp_path, chunk_frames):
     np.testing.assert_array_equal(np.concatenate([c.positions for _, c in chunks]), whole.positions)
     np.testing.assert_array_equal(np.concatenate([c.counts for _, c in chunks]), whole.counts)
     assert stream.meta == whole.meta
+
+
+def test_file_traces_are_the_labeled_columns_and_need_names(tmp_path):
+    truth = make_traces(n_frames=20, seed=4)
+    path = write_trc(tmp_path / "take.trc", truth)
+    frames = read_capture(path, keep_labels=True)
+    traces = file_traces(frames, path)
+    assert traces.names == truth.names
+    np.testing.assert_array_equal(np.isnan(traces.positions), np.isnan(truth.positions))
+    np.testing.assert_allclose(traces.positions, truth.positions, atol=1e-6)
+    unnamed = dataclasses.replace(frames, meta=dataclasses.replace(frames.meta, marker_names=()))
+    with pytest.raises(CaptureContentError, match="take.trc: --labeled asked for, but the file has no marker labels"):
+        file_traces(unnamed, path)
 
 
 def test_skipped_frame_numbers_become_empty_frames(tmp_path):

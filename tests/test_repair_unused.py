@@ -1,6 +1,8 @@
 """Adding unused data back into gaps (3.4.4, eq. 3.9)."""
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -46,11 +48,12 @@ def test_an_unused_location_that_would_stretch_the_rope_is_not_taken(ropes):
     outward = truth.positions[99, 4] - truth.positions[99, 3]
     ghost = truth.positions[99, 4] + 0.029 * outward / np.linalg.norm(outward)
     unused = cloud(truth.n_frames, {100: [ghost]}, truth.meta)
-    filled, remaining = add_unused(traces, unused, structure)
+    no_gate = UnusedParams(max_prediction_error=np.inf)  # the stretch check alone decides here
+    filled, remaining = add_unused(traces, unused, structure, no_gate)
     assert (filled.provenance[100:105, 4] == Provenance.MISSING).all()
     assert remaining.n_points == 1
     # a looser stretch tolerance accepts it
-    filled, remaining = add_unused(traces, unused, structure, UnusedParams(alpha=0.2))
+    filled, remaining = add_unused(traces, unused, structure, dataclasses.replace(no_gate, alpha=0.2))
     assert filled.provenance[100, 4] == Provenance.RECOVERED_UNUSED and remaining.n_points == 0
 
 
@@ -77,7 +80,31 @@ def test_unused_frames_must_match_the_traces(ropes):
         add_unused(truth, cloud(10, {0: [[0, 0, 0]]}, truth.meta), structure)
 
 
-@pytest.mark.parametrize("changes", [{"alpha": 2.0}, {"max_distance": 0.0}, {"max_rounds": 0}])
+@pytest.mark.parametrize("changes", [{"alpha": 2.0}, {"max_distance": 0.0}, {"max_prediction_error": 0.0},
+                                     {"max_rounds": 0}])
 def test_bad_unused_parameters_name_the_parameter(changes):
     with pytest.raises(ParameterError, match=next(iter(changes))):
         UnusedParams(**changes)
+
+
+def test_an_unobserved_marker_does_not_take_its_missing_neighbours_location(ropes):
+    # The failure of eq. 3.9 alone on the real rope DLO1/62: marker 4 unobserved for a while, its rope
+    # neighbour 3 missing too (no eq. 3.4 veto), and another marker's locations unused 2 cm beside
+    # marker 4 (there, the neighbour's). The constant-velocity gate (eq. 3.1, s = 2) refuses them.
+    truth, structure = ropes
+    positions = truth.positions.copy()
+    positions[60:80, 3] = np.nan
+    positions[60:80, 4] = np.nan
+    traces = LabeledTraces.from_positions(positions, truth.meta)
+    offset = np.array([0.0, 0.0, 0.02])  # 2 cm: within max_distance (3 cm) of marker 4's previous sample
+    near_4 = {f: [truth.positions[f, 4] + offset] for f in range(60, 80)}
+    unused = cloud(truth.n_frames, near_4, truth.meta)
+    ungated, _ = add_unused(traces, unused, structure, UnusedParams(max_prediction_error=np.inf))
+    assert (ungated.provenance[60:80, 4] == Provenance.RECOVERED_UNUSED).all()  # the wrong locations, taken
+    filled, remaining = add_unused(traces, unused, structure)
+    assert (filled.provenance[60:80, 4] == Provenance.MISSING).all() and remaining.n_points == 20
+    # the marker's own locations, where its velocity carries it, still pass the gate
+    own = cloud(truth.n_frames, {f: [truth.positions[f, 4]] for f in range(60, 80)}, truth.meta)
+    filled, remaining = add_unused(traces, own, structure)
+    assert (filled.provenance[60:80, 4] == Provenance.RECOVERED_UNUSED).all() and remaining.n_points == 0
+    np.testing.assert_array_equal(filled.positions[60:80, 4], truth.positions[60:80, 4])

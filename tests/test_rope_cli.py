@@ -4,11 +4,13 @@ from __future__ import annotations
 import json
 
 import numpy as np
+from pxr import UsdGeom
 
 from nrusd.capture.model import Provenance
 from nrusd.usd import TRACES_PATH, UNUSED_PATH, LayerProvenance, check_file, open_stage, read_markers, read_per_trace, read_traces, write_markers_layer
 from nrusd.usd.rope import ROPES_PATH, read_rope_curves
-from test_track import measured_count, swinging_ropes
+from nrusd.eval.track_scenes import swinging_ropes
+from test_track import measured_count
 
 
 def test_rope_writes_traces_unused_and_curves_that_pass_check(tmp_path, run_cli):
@@ -29,10 +31,15 @@ def test_rope_writes_traces_unused_and_curves_that_pass_check(tmp_path, run_cli)
     points, counts = read_rope_curves(stage, ROPES_PATH)
     assert counts.tolist() == [4, 4, 4] and points.shape == (frames.n_frames, 12, 3)
     # curve vertices are the repaired rope markers, rope after rope from the anchor
-    rope_of = read_per_trace(stage, TRACES_PATH)["rope"]
-    order = read_per_trace(stage, TRACES_PATH)["orderAlongRope"]
+    per_trace = read_per_trace(stage, TRACES_PATH)
+    rope_of, order = per_trace["rope"], per_trace["orderAlongRope"]
     columns = np.lexsort((order, rope_of))
     np.testing.assert_allclose(points, traces.positions[:, columns], atol=1e-5)
+    # every rope converged, and rest lengths are left for a later 'nrusd repair' to measure
+    assert (per_trace["ropeConverged"][rope_of >= 0] == 1).all() and "restLengthToNext" not in per_trace
+    widths = np.asarray(UsdGeom.BasisCurves(stage.GetPrimAtPath(ROPES_PATH)).GetWidthsAttr().Get(0))
+    np.testing.assert_allclose(widths, 0.02)  # --rope-width, on every vertex
+    assert widths.shape == (12,)
     recorded = stage.GetRootLayer().customLayerData["nrusd"]["parameters"]
     assert recorded["rope"]["max_rounds"] == 2 and json.loads(recorded["rope"]["swaps"])["alpha"] == 0.1
     assert json.loads(recorded["rope"]["gaps"])["small_gap"] == 4

@@ -95,6 +95,9 @@ def test_straight_chain_is_recovered_by_every_cost():
         assert skeleton.root == order[0]
         assert edge_accuracy(skeleton.parent, truth) == 1.0
         assert direction_accuracy(skeleton.parent, truth) == 1.0
+    tree = skeleton.joint_tree()  # joints run base to tip along the chain
+    assert np.array_equal(tree.parent, np.arange(-1, 11))
+    assert np.array_equal(tree.nodes, skeleton.rest[order])
 
 
 def test_prim_from_the_root_is_the_minimum_spanning_tree_for_symmetric_costs():
@@ -132,6 +135,8 @@ def test_edge_accuracy_is_undirected_and_checks_shapes():
     assert np.isnan(edge_accuracy(truth, np.full(4, -1)))
     with pytest.raises(ParameterError):
         edge_accuracy(truth, truth[:3])
+    with pytest.raises(ParameterError):
+        direction_accuracy(truth, truth[:3])
 
 
 def test_real_branched_wires(shared_data):

@@ -64,6 +64,10 @@ def test_skeleton_from_rig_truth(run_cli, rig, tmp_path, cost):
     moved = np.linalg.norm(skinned_points(stage, frame) - rest_points, axis=1)
     marker_moved = np.linalg.norm(scene.truth.positions[frame] - scene.truth.positions[0], axis=1)
     assert moved.max() == pytest.approx(marker_moved.max(), rel=0.2)
+    tubes = UsdGeom.Mesh(stage.GetPrimAtPath("/Tree/Branches"))
+    assert tubes.GetNormalsInterpolation() == UsdGeom.Tokens.vertex
+    assert len(tubes.GetNormalsAttr().Get()) == len(rest_points)
+    assert not tubes.GetDisplayColorAttr().HasAuthoredValue()  # the skinned tubes carry no display colour
 
 
 def test_skeleton_root_by_name_and_representative_mean(run_cli, rig, tmp_path):

@@ -18,7 +18,7 @@ from nrusd.usd import (
     read_traces,
     write_markers_layer,
 )
-from test_track import swinging_ropes
+from nrusd.eval.track_scenes import swinging_ropes
 
 
 def markers_layer(path, frames):

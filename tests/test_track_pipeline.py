@@ -10,7 +10,8 @@ from nrusd.capture.model import Provenance
 from nrusd.errors import ParameterError
 from nrusd.track import RopeSelection, TrackParams, score_labeling, track_markers
 from nrusd.track.pipeline import KEPT_CODES, RopeParams, reconstruct_ropes
-from test_track import measured_count, swinging_ropes
+from nrusd.eval.track_scenes import swinging_ropes
+from test_track import measured_count
 
 
 def rope_region(truth, n_rope_markers):

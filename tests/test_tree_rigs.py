@@ -11,15 +11,6 @@ from nrusd.tree.procedural import ProceduralTreeParams, grow_procedural_tree
 from nrusd.tree.qsm import capture_size_tree, read_qsm, read_qsm_csv, read_treeqsm_mat
 
 
-def visible(scene) -> np.ndarray:
-    """(F, M) bool: the marker has a point in the frame."""
-    seen = np.zeros((scene.n_frames, scene.n_markers), bool)
-    labels = scene.frames.labels
-    keep = labels >= 0
-    seen[scene.frames.frame_of_point()[keep], labels[keep]] = True
-    return seen
-
-
 @pytest.fixture(scope="module")
 def branches():
     return make_scene("tree-branches", seed=3)
@@ -70,7 +61,7 @@ def test_phases_still_low_high_and_tip_gaps_in_high_wind(branches):
     assert 0.002 < low < high
     speed = np.linalg.norm(scene.wind_velocity, axis=1)
     assert speed[scene.phase == 2].mean() > 2 * speed[scene.phase == 1].mean()
-    seen = visible(scene)
+    seen = scene.visible_samples()
     tips, trunk_side = scene.marker_kind == TIP, scene.marker_kind == BRANCH
     missing = lambda phase, markers: 1 - seen[scene.phase == phase][:, markers].mean()  # noqa: E731
     assert missing(0, tips) == 0  # gaps start after the stationary prefix
@@ -134,7 +125,9 @@ def test_synth_writes_tree_truth_layers(run_cli, tmp_path):
     assert np.allclose(traces.positions, scene.truth.positions, atol=1e-6)
     tree_stage = open_stage(files[1])
     points, counts = read_curves(tree_stage, "/Capture/Tree")
-    assert points.shape[0] == scene.n_frames and len(counts) == len(scene.tree.branches())
+    chains = scene.tree.branches()
+    np.testing.assert_array_equal(counts, [len(chain) for chain in chains])
+    np.testing.assert_allclose(points, scene.node_positions[:, np.concatenate(chains)], atol=1e-5)
     markers_stage = open_stage(files[0])
     capture = markers_stage.GetPrimAtPath("/Capture")
     assert np.allclose(capture.GetAttribute("nrusd:capture:fanPosition").Get(), scene.fan_position)

@@ -101,6 +101,9 @@ def test_leaves_are_instanced_prototypes(tree_file, geometries):
     assert instancer
     targets = instancer.GetPrototypesRel().GetTargets()
     assert len(targets) == 1 and stage.GetPrimAtPath(targets[0]).IsA(UsdGeom.Mesh)
+    prototype = UsdGeom.Mesh(stage.GetPrimAtPath(targets[0]))
+    assert prototype.GetDoubleSidedAttr().Get() and prototype.GetSubdivisionSchemeAttr().Get() == UsdGeom.Tokens.none
+    assert np.allclose(prototype.GetDisplayColorAttr().Get()[0], leaves.prototypes[0].colour)
     positions = np.asarray(instancer.GetPositionsAttr().Get())
     assert len(positions) == leaves.n_instances
     assert np.allclose(positions, leaves.positions, atol=1e-6)
@@ -126,6 +129,7 @@ def test_mesh_leaf_fallback(geometries, tmp_path):
     mesh = UsdGeom.Mesh(stage.GetPrimAtPath(f"{TREE_PATH}/Leaves/ovate"))
     assert mesh
     assert len(mesh.GetPointsAttr().Get()) == leaves.n_instances * len(leaves.prototypes[0].points)
+    assert mesh.GetDoubleSidedAttr().Get()
     assert not stage.GetPrimAtPath(f"{TREE_PATH}/Leaves").IsA(UsdGeom.PointInstancer)
 
 

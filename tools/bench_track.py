@@ -38,14 +38,10 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 
-REPO = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(REPO / "tests"))
-
-from test_track import real_rope_capture, swinging_ropes  # noqa: E402
-
-from nrusd.repair.gaps import GapParams  # noqa: E402
-from nrusd.capture.model import UnlabeledFrames  # noqa: E402
-from nrusd.track import (  # noqa: E402
+from nrusd.capture.model import UnlabeledFrames
+from nrusd.eval.track_scenes import real_rope_capture, swinging_ropes
+from nrusd.repair.gaps import GapParams
+from nrusd.track import (
     RopeSelection,
     TrackParams,
     match_source,
@@ -53,10 +49,12 @@ from nrusd.track import (  # noqa: E402
     track_markers,
     track_rope_and_actor,
 )
-from nrusd.track.pipeline import RopeParams, reconstruct_ropes  # noqa: E402
+from nrusd.track.pipeline import RopeParams, reconstruct_ropes
+
+REPO = Path(__file__).resolve().parent.parent
 
 
-def baseline_labeling(frames, n_prefix: int, radius: float) -> np.ndarray:
+def baseline_labeling(frames, radius: float) -> np.ndarray:
     """(F, M) source: last position of each label matched to the frame's points by Hungarian assignment."""
     first = frames.frame(0)
     last = first.copy()
@@ -92,32 +90,25 @@ def bench_speed(seconds: float, repeats: int) -> None:
     frames = UnlabeledFrames(frames.positions, frames.frame_offsets, frames.meta)
     print(f"scene: {frames.n_frames} frames, {truth.n_markers} markers ({n_rope} rope, {truth.n_markers - n_rope} actor), "
           f"{int((labels < 0).sum())} ghost locations")
-    timings = {"baseline": [], "track": [], "actor": [], "actor_single": [], "chain": [], "chain_single": [],
-               "chain_midpoint": []}
     single = TrackParams(consensus=False)
     midpoint = RopeParams(gaps=GapParams(method="midpoint"))
+    runs = {
+        "baseline": lambda: baseline_labeling(frames, 0.04),
+        "track": lambda: track_markers(frames),
+        "actor": lambda: track_rope_and_actor(frames, TrackParams(), selection),
+        "actor_single": lambda: track_rope_and_actor(frames, single, selection),
+        "chain": lambda: reconstruct_ropes(frames, rope_selection=selection),
+        "chain_single": lambda: reconstruct_ropes(frames, RopeParams(track=single), rope_selection=selection),
+        "chain_midpoint": lambda: reconstruct_ropes(frames, midpoint, rope_selection=selection),
+    }
+    timings = {name: [] for name in runs}
+    results = {}
     for _ in range(repeats):
-        start = time.perf_counter()
-        base = baseline_labeling(frames, 100, 0.04)
-        timings["baseline"].append(time.perf_counter() - start)
-        start = time.perf_counter()
-        plain = track_markers(frames)
-        timings["track"].append(time.perf_counter() - start)
-        start = time.perf_counter()
-        track_rope_and_actor(frames, TrackParams(), selection)
-        timings["actor"].append(time.perf_counter() - start)
-        start = time.perf_counter()
-        track_rope_and_actor(frames, single, selection)
-        timings["actor_single"].append(time.perf_counter() - start)
-        start = time.perf_counter()
-        chain = reconstruct_ropes(frames, rope_selection=selection)
-        timings["chain"].append(time.perf_counter() - start)
-        start = time.perf_counter()
-        reconstruct_ropes(frames, RopeParams(track=single), rope_selection=selection)
-        timings["chain_single"].append(time.perf_counter() - start)
-        start = time.perf_counter()
-        reconstruct_ropes(frames, midpoint, rope_selection=selection)
-        timings["chain_midpoint"].append(time.perf_counter() - start)
+        for name, run in runs.items():
+            start = time.perf_counter()
+            results[name] = run()
+            timings[name].append(time.perf_counter() - start)
+    base, plain, chain = results["baseline"], results["track"], results["chain"]
     best = {name: min(values) for name, values in timings.items()}
     for name, seconds_taken in best.items():
         print(f"{name:14s} {frames.n_frames / seconds_taken:8.0f} frames/s  ({seconds_taken:.2f} s, "

@@ -24,6 +24,7 @@ for _name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import argparse  # noqa: E402
 import time  # noqa: E402
+from functools import partial  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -31,7 +32,13 @@ from scipy.spatial import ConvexHull, cKDTree  # noqa: E402
 
 from nrusd.eval.crown import compare_crowns, hull_iou, mean_turning_angle, tip_nodes  # noqa: E402
 from nrusd.tree.crown import SHAPE_PRESETS, FlowParams, grow_crown, preset_params  # noqa: E402
-from nrusd.tree.lsystem import LSystemParams, grow_comparison, grow_pure_lsystem  # noqa: E402
+from nrusd.tree.lsystem import (  # noqa: E402
+    LSystemParams,
+    grow_combined,
+    grow_comparison,
+    grow_dla,
+    grow_pure_lsystem,
+)
 from nrusd.tree.pipe import with_pipe_radii  # noqa: E402
 from nrusd.tree.procedural import grow_procedural_tree  # noqa: E402
 
@@ -83,14 +90,11 @@ def bench_comparison(baseline: float, quick: bool) -> None:
     start = time.perf_counter()
     results = grow_comparison(params, seed=0)
     total = time.perf_counter() - start
+    # time each method alone: grow_comparison runs them in sequence; DLA gets as many particles as it used there
+    methods = {"combined": partial(grow_combined, params, seed=0), "lsystem": partial(grow_pure_lsystem, params, seed=0),
+               "dla": partial(grow_dla, params, n_particles=results["dla"].n_particles, seed=0)}
     for name, result in results.items():
-        # time each method alone: grow_comparison runs them in sequence
-        from nrusd.tree import lsystem
-
-        method = {"combined": lambda: lsystem.grow_combined(params, seed=0),
-                  "lsystem": lambda: lsystem.grow_pure_lsystem(params, seed=0),
-                  "dla": lambda: lsystem.grow_dla(params, n_particles=result.n_particles, seed=0)}[name]
-        elapsed = best_of(method, 1)
+        elapsed = best_of(methods[name], 1)
         print(f"{name:>9} {result.n_particles:>9} {result.n_segments:>8} {result.n_walk_steps:>10} "
               f"{elapsed:>8.3f} {elapsed / baseline:>10.2f} {mean_turning_angle(result.tree):>8.1f}")
     print(f"(all three: {total:.2f} s; turn = mean angle between consecutive segments, how curved branches run)")

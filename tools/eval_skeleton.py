@@ -33,6 +33,12 @@ ABLATION = {
 }
 
 
+def rig_traces(scene) -> tuple[LabeledTraces, int]:
+    """Traces of a tree-branches rig from its labels, split duplicates merged (2.4.1 step 1), and its trunk-base column."""
+    frames = deduplicate_frames(scene.frames, SkeletonParams().duplicate_distance)
+    return traces_from_labeled_frames(frames, scene.n_markers), int(np.flatnonzero(scene.marker_parent < 0)[0])
+
+
 def deft_parent(topology: dict) -> np.ndarray:
     """(N,) true parent vertex of a DEFT branched wire, rooted at vertex 0 (an end of the main branch)."""
     n_parent, n_child1 = topology["n_parent"], topology["n_child1"]
@@ -70,10 +76,8 @@ def main() -> int:
     n_markers = []
     for seed in range(args.seeds):
         scene = make_scene("tree-branches", seed=seed)
-        frames = deduplicate_frames(scene.frames, SkeletonParams().duplicate_distance)
-        traces = traces_from_labeled_frames(frames, scene.n_markers)
+        traces, root = rig_traces(scene)
         n_markers.append(scene.n_markers)
-        root = int(np.flatnonzero(scene.marker_parent < 0)[0])
         for name, params in ABLATION.items():
             start = time.perf_counter()
             skeleton = estimate_skeleton(traces, params, root=root)
@@ -84,10 +88,9 @@ def main() -> int:
             continue
         # the same rig on a real branching structure scaled to 2.2 m (more markers: the QSMs branch more)
         scene = make_scene("tree-branches", seed=0, qsm=str(qsm))
-        frames = deduplicate_frames(scene.frames, SkeletonParams().duplicate_distance)
-        traces = traces_from_labeled_frames(frames, scene.n_markers)
+        traces, root = rig_traces(scene)
         for name, params in ABLATION.items():
-            skeleton = estimate_skeleton(traces, params, root=int(np.flatnonzero(scene.marker_parent < 0)[0]))
+            skeleton = estimate_skeleton(traces, params, root=root)
             columns[name][f"{label} ({scene.n_markers})"] = edge_accuracy(skeleton.parent, scene.marker_parent)
     if (args.data / "deft-branched-wire").is_dir():
         for case, traces, parent in deft_cases(args.data):

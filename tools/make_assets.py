@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from nrusd.capture.c3d import write_c3d
-from nrusd.capture.model import LabeledTraces, UnlabeledFrames
+from nrusd.capture.model import LabeledTraces, UnlabeledFrames, traces_from_labeled_frames
 from nrusd.capture.rigs import make_scene
 
 ASSETS = Path(__file__).resolve().parent.parent / "assets"
@@ -37,17 +37,13 @@ def unlabeled_slots(frames: UnlabeledFrames) -> LabeledTraces:
     return LabeledTraces.from_positions(slots, frames.meta, names=tuple(f"*{k}" for k in range(n_slots)))
 
 
-def labeled_markers(frames: UnlabeledFrames, n_markers: int) -> LabeledTraces:
-    """The observed cloud with its true labels (ghosts and split duplicates left out)."""
-    from nrusd.capture.model import traces_from_labeled_frames
-
-    return traces_from_labeled_frames(frames, n_markers=n_markers)
-
-
 def main() -> int:
     for file_name, scene_name, seed, duration, keep_labels in ASSET_SCENES:
         scene = make_scene(scene_name, seed, duration=duration)
-        traces = labeled_markers(scene.frames, scene.truth.n_markers) if keep_labels else unlabeled_slots(scene.frames)
+        if keep_labels:  # the observed cloud with its true labels (ghosts and split duplicates left out)
+            traces = traces_from_labeled_frames(scene.frames, n_markers=scene.truth.n_markers)
+        else:
+            traces = unlabeled_slots(scene.frames)
         path = write_c3d(ASSETS / file_name, traces, units="mm", up_axis="Z")
         print(f"{path}: {scene_name} seed {seed}, {traces.n_frames} frames, {traces.n_markers} slots, "
               f"{path.stat().st_size / 1e3:.0f} kB")

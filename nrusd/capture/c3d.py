@@ -22,8 +22,7 @@ a 67 MB, 60,000-frame, 70-marker file; tools/bench_ingest.py); blocks of
 ``chunk_frames`` are cut from it. Streaming frame by frame with the ``c3d``
 package was tried and left out: it disagrees with ezc3d on real files (all
 samples invalid in C3D.ORG sample_30/marche281.c3d, different camera
-bits), so a long
-session is bounded in memory only in the text formats.
+bits), so a long session is bounded in memory only in the text formats.
 """
 from __future__ import annotations
 
@@ -34,9 +33,9 @@ import numpy as np
 
 from nrusd.capture.model import LabeledTraces
 from nrusd.capture.readers import FileHeader, block_from_dense
-from nrusd.fileio import atomic_output
 from nrusd.capture.units import METRES_PER_UNIT, from_y_up, parse_unit
 from nrusd.errors import CaptureFormatError, ParameterError
+from nrusd.fileio import atomic_output
 
 NON_MARKER_GROUPS = ("ANGLES", "FORCES", "MOMENTS", "POWERS", "SCALARS", "REACTIONS", "MODELED")
 

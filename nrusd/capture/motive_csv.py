@@ -24,7 +24,16 @@ from pathlib import Path
 
 import numpy as np
 
-from nrusd.capture.readers import FileHeader, RawBlock, block_from_dense, frame_numbers, iter_text_chunks, parse_rows
+from nrusd.capture.readers import (
+    FileHeader,
+    RawBlock,
+    block_from_dense,
+    frame_numbers,
+    iter_text_chunks,
+    marker_columns,
+    parse_rows,
+    read_first_line,
+)
 from nrusd.capture.units import parse_unit
 from nrusd.errors import CaptureContentError, CaptureFormatError
 
@@ -32,14 +41,9 @@ RIGID_BODY_FIELDS = 11  # id, x, y, z, qx, qy, qz, qw, yaw, pitch, roll (Motive 
 UP_REASON = "Motive's default lab frame; the export does not say"
 
 
-def _first_line(path: Path) -> str:
-    with open(path, encoding="utf-8", errors="replace") as handle:
-        return handle.readline().lstrip("\ufeff").strip()
-
-
 def open_motive_csv(path: Path, *, chunk_frames: int | None = None):
     """FileHeader and RawBlock iterator for either Motive CSV layout (see the module docstring)."""
-    if _first_line(path).startswith("Format Version"):
+    if read_first_line(path).strip().startswith("Format Version"):
         return _open_table(path, chunk_frames)
     return _open_rows(path, chunk_frames)
 
@@ -69,7 +73,7 @@ def _open_rows(path: Path, chunk_frames: int | None):
                         n_frames_declared=declared, notes=notes)
     column_of_id: dict[str, int] = {}
 
-    def parse(rows: list[str], first_line: int) -> RawBlock:
+    def parse(rows: list[str], first_line: int, n_cut: int) -> RawBlock:
         numbers, times, counts, positions, labels = [], [], [], [], []
         for offset, row in enumerate(rows):
             fields = row.split(",")
@@ -104,13 +108,12 @@ def _open_rows(path: Path, chunk_frames: int | None):
         return RawBlock(
             frame_numbers=np.asarray(numbers, dtype=np.int64), times=np.asarray(times),
             positions=block_positions, counts=np.asarray(counts, dtype=np.int64),
-            labels=np.asarray(labels, dtype=np.int64),
+            labels=np.asarray(labels, dtype=np.int64), n_dropped=n_cut,
         )
 
     def blocks():
         for rows, first_line, n_cut in iter_text_chunks(path, ",", n_header, chunk_frames):
-            block = parse(rows, first_line)
-            yield RawBlock(block.frame_numbers, block.times, block.positions, block.counts, block.labels, n_cut)
+            yield parse(rows, first_line, n_cut)
 
     return header, blocks()
 
@@ -192,10 +195,8 @@ def _open_table(path: Path, chunk_frames: int | None):
             table = parse_rows(rows, ",", str(path), first_line)
             if len(table) == 0:
                 continue
-            width = table.shape[1]
-            padded = np.pad(table, ((0, 0), (0, max(0, int(index.max()) + 1 - width))), constant_values=np.nan)
             block, _ = block_from_dense(str(path), frame_numbers(table[:, 0], str(path), first_line), table[:, 1],
-                                        padded[:, index], n_dropped=n_cut)
+                                        marker_columns(table, index), n_dropped=n_cut)
             yield block
 
     return header, blocks()

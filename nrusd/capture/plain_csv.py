@@ -17,7 +17,15 @@ from pathlib import Path
 
 import numpy as np
 
-from nrusd.capture.readers import FileHeader, block_from_dense, frame_numbers, iter_text_chunks, parse_rows
+from nrusd.capture.readers import (
+    FileHeader,
+    block_from_dense,
+    frame_numbers,
+    iter_text_chunks,
+    marker_columns,
+    parse_rows,
+    read_first_line,
+)
 from nrusd.capture.units import parse_unit
 from nrusd.errors import CaptureContentError, CaptureFormatError
 
@@ -28,14 +36,9 @@ N_NEXUS_HEADER = 5  # Trajectories, rate, names, Frame/Sub Frame/X/Y/Z, units
 NEXUS_SECTIONS = ("Devices", "Joints", "Model Outputs", "Segments", "Trajectories")
 
 
-def _read_head(path: Path, n_lines: int) -> list[str]:
-    with open(path, encoding="utf-8", errors="replace") as handle:
-        return [line.rstrip("\r\n").lstrip("\ufeff") for line, _ in zip(handle, range(n_lines))]
-
-
 def open_plain_csv(path: Path, *, chunk_frames: int | None = None):
     """FileHeader and RawBlock iterator for a plain or Vicon Nexus CSV (see the module docstring)."""
-    first_row = _read_head(path, 1)[0]
+    first_row = read_first_line(path)
     delimiter = ";" if first_row.count(";") > first_row.count(",") else ","
     if first_row.split(delimiter)[0].strip() in NEXUS_SECTIONS:
         return _open_nexus(path, delimiter, chunk_frames)
@@ -118,12 +121,11 @@ def _blocks(path, delimiter, n_header, chunk_frames, frame_column, time_column, 
         table = parse_rows(rows, delimiter, str(path), first_line)
         if len(table) == 0:
             continue
-        table = np.pad(table, ((0, 0), (0, max(0, int(index.max()) + 1 - table.shape[1]))), constant_values=np.nan)
         if frame_column is not None:
             numbers = frame_numbers(table[:, frame_column], str(path), first_line)
         else:
             numbers = n_rows + np.arange(len(table), dtype=np.int64)
         times = table[:, time_column] if time_column is not None else None
         n_rows += len(table)
-        block, _ = block_from_dense(str(path), numbers, times, table[:, index], n_dropped=n_cut)
+        block, _ = block_from_dense(str(path), numbers, times, marker_columns(table, index), n_dropped=n_cut)
         yield block

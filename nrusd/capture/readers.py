@@ -33,7 +33,12 @@ from pathlib import Path
 import numpy as np
 
 from nrusd.capture import units as unit_conv
-from nrusd.capture.model import CaptureMeta, UnlabeledFrames
+from nrusd.capture.model import (
+    CaptureMeta,
+    LabeledTraces,
+    UnlabeledFrames,
+    traces_from_labeled_frames,
+)
 from nrusd.errors import CaptureContentError, CaptureFormatError, ParameterError
 
 DEFAULT_CHUNK_FRAMES = 10_000  # frames per block when streaming a text file
@@ -137,6 +142,23 @@ def frame_numbers(column: np.ndarray, where: str, first_line: int) -> np.ndarray
         line = first_line + int(np.argmax(np.isnan(column)))
         raise CaptureFormatError(f"{where}: line {line}: row without a frame number")
     return column.astype(np.int64)
+
+
+def marker_columns(table: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """``(n, M, 3)`` samples at the columns ``index (M, 3)`` of a parsed ``(n, W)`` table.
+
+    Columns beyond the table's width (every row of the chunk ended early) are NaN: gaps.
+    """
+    width = int(index.max()) + 1
+    if table.shape[1] < width:
+        table = np.pad(table, ((0, 0), (0, width - table.shape[1])), constant_values=np.nan)
+    return table[:, index]
+
+
+def read_first_line(path: str | os.PathLike) -> str:
+    """The first line of a text capture file, without its line end or a UTF-8 byte-order mark."""
+    with open(path, encoding="utf-8", errors="replace") as handle:
+        return handle.readline().rstrip("\r\n").lstrip("\ufeff")
 
 
 def check_input_file(path: str | os.PathLike) -> Path:
@@ -432,6 +454,16 @@ def collect_frames(stream: CaptureStream) -> UnlabeledFrames:
         meta=stream.meta,
         labels=np.concatenate([frames.labels for frames in chunks]) if stream.keep_labels else None,
     )
+
+
+def file_traces(frames: UnlabeledFrames, source: str | os.PathLike) -> LabeledTraces:
+    """``(F, M, 3)`` traces of a capture read with ``keep_labels``, one column per marker the file names.
+
+    CaptureContentError naming ``source`` if the file names no markers (``--labeled`` needs them).
+    """
+    if not frames.meta.marker_names:
+        raise CaptureContentError(f"{source}: --labeled asked for, but the file has no marker labels")
+    return traces_from_labeled_frames(frames, n_markers=len(frames.meta.marker_names))
 
 
 def parse_rows(lines: list[str], delimiter: str, where: str, first_line: int) -> np.ndarray:

@@ -36,9 +36,9 @@ from nrusd.capture.readers import (
     iter_text_chunks,
     parse_rows,
 )
-from nrusd.fileio import atomic_output
 from nrusd.capture.units import METRES_PER_UNIT, from_y_up, parse_unit
 from nrusd.errors import CaptureFormatError, ParameterError
+from nrusd.fileio import atomic_output
 
 N_HEADER_LINES = 5  # PathFileType, keys, values, names, X1/Y1/Z1
 

@@ -62,8 +62,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_progress_arg(parser)
 
 
-def _dress(tree, *, pipe, leaf_params, seed, args, tips=None, leaves=None, extra=None, curve_colours=None):
-    """TreeGeometry for one variant: pipe-model radii (--tip-radius), tubes and leaves around a grown structure."""
+def _dress(tree, *, pipe, leaf_params, seed, with_leaves, with_tubes, tips=None, leaves=None, extra=None,
+           curve_colours=None):
+    """TreeGeometry for one variant: pipe-model radii (--tip-radius), tubes and leaves around a grown structure.
+
+    ``leaves`` (Instances) are placed by :func:`place_leaves` when not given; ``extra`` adds more
+    instance groups (Flowers, Fruits) beside them; ``with_leaves`` False drops all of them.
+    """
     from nrusd.tree.leaves import place_leaves
     from nrusd.tree.pipe import with_pipe_radii
     from nrusd.tree.tubes import sweep_tubes
@@ -71,10 +76,10 @@ def _dress(tree, *, pipe, leaf_params, seed, args, tips=None, leaves=None, extra
 
     tree = with_pipe_radii(tree, pipe)
     instances = {}
-    if not args.no_leaves:
+    if with_leaves:
         instances["Leaves"] = leaves if leaves is not None else place_leaves(tree, leaf_params, seed=seed)
         instances.update(extra or {})
-    tubes = None if args.no_tubes else sweep_tubes(tree, radii=tree.radius, n_sides=6, n_between=0)
+    tubes = sweep_tubes(tree, radii=tree.radius, n_sides=6, n_between=0) if with_tubes else None
     return TreeGeometry(tree=tree, instances=instances, tubes=tubes, captured_tips=tips, curve_colours=curve_colours)
 
 
@@ -105,6 +110,9 @@ def run(args: argparse.Namespace) -> int:
     pipe = parameters_from_args(PipeParams, args, "pipe")
     leaf_params = parameters_from_args(LeafParams, args, "leaves")
     parameters = {"method": args.method, "seed": args.seed, "pipe": pipe, "leaves": leaf_params}
+    # how every variant is dressed with radii, tubes and leaves
+    dressing = {"pipe": pipe, "leaf_params": leaf_params, "seed": args.seed, "with_leaves": not args.no_leaves,
+                "with_tubes": not args.no_tubes}
     rate = 24.0
     if args.method == "particle-flow":
         if args.markers is None:
@@ -119,8 +127,7 @@ def run(args: argparse.Namespace) -> int:
         for preset in particle_flow.SHAPE_PRESETS:
             crown = particle_flow.grow_crown(tips.positions, particle_flow.preset_params(flow_params, preset),
                                              wind_direction=wind, seed=args.seed)
-            variants[preset] = _dress(crown.tree, pipe=pipe, leaf_params=leaf_params, seed=args.seed, args=args,
-                                      tips=tips.positions)
+            variants[preset] = _dress(crown.tree, **dressing, tips=tips.positions)
         parameters.update(tips=tip_params, flow=flow_params, wind=[float(v) for v in wind],
                           n_recorded_tips=tips.n_tips, n_noise_clusters=len(tips.noise))
         summary = (f"{tips.n_tips} recorded tips ({len(tips.noise)} noise clusters dropped), "
@@ -139,8 +146,7 @@ def run(args: argparse.Namespace) -> int:
         if shape not in results:
             raise ParameterError(f"--shape {shape!r} is not one of {', '.join(results)}")
         variants = {
-            name: _dress(result.tree, pipe=pipe, leaf_params=leaf_params, seed=args.seed, args=args, tips=tips,
-                         leaves=result.instances.get("Leaves"),
+            name: _dress(result.tree, **dressing, tips=tips, leaves=result.instances.get("Leaves"),
                          extra={k: v for k, v in result.instances.items() if k != "Leaves"},
                          curve_colours=result.curve_colours)
             for name, result in results.items()

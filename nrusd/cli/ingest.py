@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
 import sys
 from pathlib import Path
 
@@ -79,25 +78,14 @@ def _chunk_frames(args: argparse.Namespace) -> int | None:
     return None
 
 
-def _labels_required(frames, source: Path) -> None:
-    from nrusd.errors import CaptureContentError
-
-    if not frames.meta.marker_names:
-        raise CaptureContentError(f"{source}: --labeled asked for, but the file has no marker labels")
-
-
 def _ingest_whole(args, stream, provenance, traces_path):
-    """One markers layer (and traces layer); returns (frames, points, meta, traces or None)."""
-    from nrusd.capture.model import traces_from_labeled_frames
-    from nrusd.capture.readers import collect_frames
+    """One markers layer (and traces layer); returns (n_frames, n_points, meta, n_traces or None)."""
+    from nrusd.capture.readers import collect_frames, file_traces
     from nrusd.fileio import removed_on_failure
     from nrusd.usd import write_markers_layer, write_traces_layer
 
     frames = collect_frames(stream)
-    traces = None
-    if traces_path is not None:
-        _labels_required(frames, args.input)
-        traces = traces_from_labeled_frames(frames, n_markers=len(frames.meta.marker_names))
+    traces = file_traces(frames, args.input) if traces_path is not None else None
     write_markers_layer(args.output, frames, provenance)
     if traces is not None:
         with removed_on_failure([args.output]):
@@ -107,25 +95,9 @@ def _ingest_whole(args, stream, provenance, traces_path):
 
 def _ingest_clips(args, stream, provenance, traces_path):
     """Markers (and traces) as value clips, one chunk of the stream in memory at a time."""
-    from nrusd.capture.model import traces_from_labeled_frames
-    from nrusd.usd import MARKERS_PATH, TRACES_PATH
-    from nrusd.usd.clips import ClipLayerWriter, remove_clip_layer
+    from nrusd.usd.clips import write_capture_clips
 
-    traces_writer = ClipLayerWriter(traces_path, TRACES_PATH, provenance) if traces_path else contextlib.nullcontext()
-    with ClipLayerWriter(args.output, MARKERS_PATH, provenance) as markers, traces_writer as traces:
-        for start, frames in stream:
-            markers.add_markers(start, frames)
-            if traces is not None:
-                _labels_required(frames, args.input)
-                traces.add_traces(start, traces_from_labeled_frames(frames, n_markers=len(frames.meta.marker_names)))
-        meta = stream.meta
-        markers.finish(meta)
-        if traces is not None:
-            try:
-                traces.finish(meta, trace_names=meta.marker_names, sublayers=(str(args.output),))
-            except BaseException:
-                remove_clip_layer(args.output)  # no half of a two-file output
-                raise
+    meta = write_capture_clips(stream, args.output, provenance, traces_path)
     return stream.n_frames, stream.n_points, meta, len(meta.marker_names) if traces_path else None
 
 

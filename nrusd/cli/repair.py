@@ -11,7 +11,8 @@ DESCRIPTION = """Repair the rope traces of /Capture/Traces in one pass:
      undone, case-based (--swap-method case) or by brute force over permutations
      (--swap-method brute, capped by --swap-max-permutations);
   2. unused data (3.4.4, eq. 3.9): locations in /Capture/Unused that fit a gap's
-     ends without stretching the rope are added back, until none fit;
+     ends without stretching the rope, where the trace's velocity carries it
+     (--unused-max-prediction-error), are added back, until none fit;
   3. gaps (3.4.3): gaps under --gap-small-gap frames are interpolated linearly,
      longer ones from neighbouring markers on the same rope (--gap-method
      constrained, the default, or the dissertation's recursive midpoint
@@ -32,23 +33,53 @@ examples:
 """
 
 
+# the repair option group, shared with 'nrusd rope': (params attribute and --params section, flag prefix, help title)
+REPAIR_STAGES = (
+    ("swaps", "swap_", "swap repair (3.4.2), flags --swap-*"),
+    ("gaps", "gap_", "gap filling (3.4.3), flags --gap-*"),
+    ("unused", "unused_", "adding unused data (3.4.4), flags --unused-*"),
+)
+
+
+def repair_param_classes() -> dict[str, type]:
+    """The parameter class of each repair stage, keyed like :data:`REPAIR_STAGES` (imported lazily)."""
+    from nrusd.repair.gaps import GapParams
+    from nrusd.repair.swaps import SwapParams
+    from nrusd.repair.unused import UnusedParams
+
+    return {"swaps": SwapParams, "gaps": GapParams, "unused": UnusedParams}
+
+
+def add_repair_args(parser: argparse.ArgumentParser) -> None:
+    """The --swap-*, --gap-* and --unused-* flag groups of the three repair stages."""
+    from nrusd.cli.common import add_parameter_args
+
+    classes = repair_param_classes()
+    for name, prefix, title in REPAIR_STAGES:
+        add_parameter_args(parser, classes[name], title, prefix=prefix)
+
+
+def repair_params_from_args(args: argparse.Namespace) -> dict:
+    """{"swaps": SwapParams, "gaps": GapParams, "unused": UnusedParams} from defaults, --params sections and flags."""
+    from nrusd.cli.common import parameters_from_args
+
+    classes = repair_param_classes()
+    return {name: parameters_from_args(classes[name], args, section=name, prefix=prefix)
+            for name, prefix, _ in REPAIR_STAGES}
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from nrusd.cli.common import add_output_arg, add_parameter_args, add_params_file_arg
-    from nrusd.cli.rope import STAGES, _stage_classes
+    from nrusd.cli.common import add_output_arg, add_params_file_arg
 
     parser.add_argument("input", type=Path, help="traces layer (/Capture/Traces with rope structure)")
     add_output_arg(parser, "repaired traces layer")
     parser.add_argument("--swap-method", choices=["case", "brute"], default="case",
                         help="3.4.2 swap search: case-based (default) or brute force")
-    classes = _stage_classes()
-    for _, class_name, prefix, _, title in STAGES:
-        add_parameter_args(parser, classes[class_name], title, prefix=prefix)
+    add_repair_args(parser)
     add_params_file_arg(parser)
 
 
 def run(args: argparse.Namespace) -> int:
-    from nrusd.cli.common import parameters_from_args
-    from nrusd.cli.rope import STAGES, _stage_classes
     from nrusd.repair.gaps import fill_gaps
     from nrusd.repair.swaps import repair_swaps
     from nrusd.repair.unused import add_unused
@@ -58,9 +89,7 @@ def run(args: argparse.Namespace) -> int:
                            read_markers, read_per_trace, read_traces, write_traces_layer)
 
     check_output_path(args.output)
-    classes = _stage_classes()
-    params = {name: parameters_from_args(classes[class_name], args, section=section, prefix=prefix)
-              for name, class_name, prefix, section, _ in STAGES}
+    params = repair_params_from_args(args)
     stage = open_stage(args.input)
     traces = read_traces(stage, TRACES_PATH)
     structure = structure_from_per_trace(read_per_trace(stage, TRACES_PATH), traces.positions)

@@ -33,25 +33,9 @@ examples:
   nrusd rope ropes_markers.usd -o ropes.usd --swap-method brute --max-rounds 5 --swap-alpha 0.1
 """
 
-ACTOR_PATH = "/Capture/Actor"
-# (attribute of RopeParams, parameter class name, flag prefix, --params section, help title)
-STAGES = (
-    ("swaps", "SwapParams", "swap_", "swaps", "swap repair (3.4.2), flags --swap-*"),
-    ("gaps", "GapParams", "gap_", "gaps", "gap filling (3.4.3), flags --gap-*"),
-    ("unused", "UnusedParams", "unused_", "unused", "adding unused data (3.4.4), flags --unused-*"),
-)
-
-
-def _stage_classes() -> dict:
-    from nrusd.repair.gaps import GapParams
-    from nrusd.repair.swaps import SwapParams
-    from nrusd.repair.unused import UnusedParams
-
-    return {"SwapParams": SwapParams, "GapParams": GapParams, "UnusedParams": UnusedParams}
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from nrusd.cli.common import add_output_arg, add_parameter_args, add_params_file_arg, add_progress_arg
+    from nrusd.cli.repair import add_repair_args
     from nrusd.cli.track import add_rope_selection_args
     from nrusd.track import TrackParams
     from nrusd.track.pipeline import RopeParams
@@ -66,9 +50,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="rope diameter for the curves' widths, metres (default: 0.012)")
     add_parameter_args(parser, RopeParams, "iteration (3.4)")
     add_parameter_args(parser, TrackParams, "tracking (3.4.1)")
-    classes = _stage_classes()
-    for _, class_name, prefix, _, title in STAGES:
-        add_parameter_args(parser, classes[class_name], title, prefix=prefix)
+    add_repair_args(parser)
     add_params_file_arg(parser)
     add_progress_arg(parser)
 
@@ -76,12 +58,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def rope_params_from_args(args: argparse.Namespace):
     """RopeParams from defaults, the --params file's sections and the flags."""
     from nrusd.cli.common import parameters_from_args
+    from nrusd.cli.repair import repair_params_from_args
     from nrusd.track import TrackParams
     from nrusd.track.pipeline import RopeParams
 
-    classes = _stage_classes()
-    nested = {name: parameters_from_args(classes[class_name], args, section=section, prefix=prefix)
-              for name, class_name, prefix, section, _ in STAGES}
+    nested = repair_params_from_args(args)
     nested["track"] = parameters_from_args(TrackParams, args, section="track")
     return dataclasses.replace(parameters_from_args(RopeParams, args, section="rope"), **nested)
 
@@ -109,27 +90,17 @@ def write_rope_reconstruction(path: Path, input_path: Path, reconstruction, prov
     import numpy as np
 
     from nrusd.rope.curves import rope_curves
-    from nrusd.usd import CAPTURE_PATH, TRACES_PATH, UNUSED_PATH, apply_capture_meta, create_stage, define_markers, define_traces, save_stage
-    from nrusd.usd.rope import ROPES_PATH, define_rope_curves
+    from nrusd.rope.structure import PER_TRACE_ROPE, structure_to_per_trace
+    from nrusd.usd.rope import write_rope_layer
 
     traces, structure = reconstruction.traces, reconstruction.structure
     points, counts = rope_curves(traces, structure)
-    rope_of = structure.rope_of_trace(traces.n_markers)
-    order = np.full(traces.n_markers, -1, dtype=np.int64)
-    for rope in structure.ropes:
-        order[rope] = np.arange(len(rope))
-    converged = np.array([reconstruction.converged[r] if r >= 0 else False for r in rope_of], dtype=np.int32)
-    stage = create_stage(path, rate=traces.rate, start=0, end=traces.n_frames - 1, provenance=provenance,
-                         sublayers=(str(input_path),))
-    apply_capture_meta(stage.GetPrimAtPath(CAPTURE_PATH), traces.meta)
-    define_traces(stage, TRACES_PATH, traces, per_trace={"rope": rope_of, "orderAlongRope": order,
-                                                         "ropeConverged": converged})
-    define_markers(stage, UNUSED_PATH, reconstruction.unused)
-    curve_widths = np.full(len(counts), rope_width)
-    define_rope_curves(stage, ROPES_PATH, points, counts, curve_widths)
-    if reconstruction.actor_traces is not None:
-        define_traces(stage, ACTOR_PATH, reconstruction.actor_traces)
-    return save_stage(stage, path)
+    per_trace = structure_to_per_trace(structure, traces.n_markers, rest_lengths=False)
+    per_trace["ropeConverged"] = np.array([reconstruction.converged[r] if r >= 0 else False
+                                           for r in per_trace[PER_TRACE_ROPE]], dtype=np.int32)
+    return write_rope_layer(path, points, counts, np.full(len(counts), rope_width), provenance, meta=traces.meta,
+                            sublayers=(str(input_path),), traces=traces, per_trace=per_trace,
+                            unused=reconstruction.unused, actor_traces=reconstruction.actor_traces)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -145,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
     selection = rope_selection_from_args(args)
     user_ropes = load_user_ropes(args.ropes)
     frames = read_input_markers(args.input)
-    n_passes = n_label_passes(params.track) if selection is None else len(params.track.consensus_variants())
+    n_passes = n_label_passes(params.track, with_actor=selection is not None)
     with progress_bar(args, n_passes * frames.n_frames, "rope") as bar:
         reconstruction = reconstruct_ropes(frames, params, rope_selection=selection, user_ropes=user_ropes,
                                            reverse=args.reverse, progress=bar.update)

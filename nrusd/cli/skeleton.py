@@ -62,7 +62,6 @@ def run(args: argparse.Namespace) -> int:
     from nrusd.errors import CaptureContentError, ParameterError, require
     from nrusd.fileio import removed_on_failure
     from nrusd.repair.tree_motion import TreeRepairParams, repair_tree_motion
-    from nrusd.tree.model import TreeStructure
     from nrusd.tree.skeleton import SkeletonParams, estimate_skeleton, merge_duplicate_traces
     from nrusd.tree.tubes import sweep_tubes
     from nrusd.usd import (
@@ -75,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
         save_stage,
         write_traces_layer,
     )
-    from nrusd.usd.skel import define_skeleton, joint_order
+    from nrusd.usd.skel import define_skeleton
 
     check_output_path(args.output)
     repaired_path = None
@@ -88,8 +87,7 @@ def run(args: argparse.Namespace) -> int:
     traces = read_traces(open_stage(args.input), TRACES_PATH)
     require(traces.n_markers >= 2, CaptureContentError,
             f"{args.input}: a skeleton needs at least 2 traces, {TRACES_PATH} has {traces.n_markers}")
-    empty = ~traces.present.any(axis=0)
-    require(not empty.all(), CaptureContentError, f"{args.input}: {TRACES_PATH} has no samples")
+    require(traces.present.any(), CaptureContentError, f"{args.input}: {TRACES_PATH} has no samples")
     traces, _ = merge_duplicate_traces(traces, params.duplicate_distance)
     root = None
     if args.root is not None:
@@ -107,11 +105,7 @@ def run(args: argparse.Namespace) -> int:
             training[start:stop] = True
         traces, report = repair_tree_motion(traces, skeleton.parent, training, repair_params)
 
-    order = joint_order(skeleton.parent, skeleton.root)
-    joint_of = np.empty_like(order)
-    joint_of[order] = np.arange(len(order))
-    parent_joint = np.where(skeleton.parent[order] >= 0, joint_of[np.maximum(skeleton.parent[order], 0)], -1)
-    tree = TreeStructure(nodes=skeleton.rest[order], parent=parent_joint)
+    tree = skeleton.joint_tree()
     tubes = sweep_tubes(tree, tip_radius=args.tip_radius)  # nodes are joints, so tube joint indices are joint indices
 
     parameters = {"skeleton": params, "root": traces.names[skeleton.root], "tipRadius": args.tip_radius}

@@ -73,10 +73,9 @@ def read_input_markers(path: Path):
 
 
 def run(args: argparse.Namespace) -> int:
-    import numpy as np
-
     from nrusd.capture.model import Provenance
     from nrusd.cli.common import parameters_from_args, progress_bar
+    from nrusd.rope.structure import PER_TRACE_ROPE, structure_to_per_trace
     from nrusd.track import TrackParams, track_rope_and_actor
     from nrusd.track.pipeline import label_ropes, n_label_passes
     from nrusd.usd import LayerProvenance, check_output_path, write_traces_layer
@@ -85,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
     params = parameters_from_args(TrackParams, args, section="track")
     selection = rope_selection_from_args(args)
     frames = read_input_markers(args.input)
-    n_passes = n_label_passes(params) if selection is None else len(params.consensus_variants())
+    n_passes = n_label_passes(params, with_actor=selection is not None)
     with progress_bar(args, n_passes * frames.n_frames, "track") as bar:
         if selection is None:
             result, structure = label_ropes(frames, params, reverse=args.reverse, progress=bar.update)
@@ -94,10 +93,7 @@ def run(args: argparse.Namespace) -> int:
             separated = track_rope_and_actor(frames, params, selection, reverse=args.reverse, progress=bar.update)
             traces, structure = separated.combined_traces()
             unused = separated.rope.unused
-    rope_of = structure.rope_of_trace(traces.n_markers)
-    order = np.full(traces.n_markers, -1, dtype=np.int64)
-    for rope in structure.ropes:
-        order[rope] = np.arange(len(rope))
+    per_trace = structure_to_per_trace(structure, traces.n_markers, rest_lengths=False)
     provenance = LayerProvenance(
         tool="track",
         parameters={"track": params, "reverse": bool(args.reverse),
@@ -106,10 +102,10 @@ def run(args: argparse.Namespace) -> int:
         inputs=(str(args.input),),
     )
     write_traces_layer(args.output, traces, provenance, sublayers=(str(args.input),), unused=unused,
-                       per_trace={"rope": rope_of, "orderAlongRope": order})
+                       per_trace=per_trace)
     n_measured = int((traces.provenance == Provenance.MEASURED).sum())
     sys.stderr.write(f"nrusd track: {structure.n_ropes} rope(s) of {[len(r) for r in structure.ropes]} markers"
-                     f"{'' if selection is None else f', {int((rope_of < 0).sum())} actor markers'}\n")
+                     f"{'' if selection is None else f', {int((per_trace[PER_TRACE_ROPE] < 0).sum())} actor markers'}\n")
     print(f"nrusd track: {traces.n_markers} traces, {n_measured} measured samples, "
           f"{unused.n_points} unused of {frames.n_points} locations -> {args.output}")
     return 0

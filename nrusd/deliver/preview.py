@@ -1,4 +1,4 @@
-"""Off-screen preview images of grown trees with pyvista (loaded lazily).
+"""Off-screen preview images of grown trees and of whole stages with pyvista (loaded lazily).
 
 Set ``VTK_DEFAULT_OPENGL_WINDOW=vtkEGLRenderWindow`` to render without an
 X server (FACTS.md: 0.45 s for the first frame instead of 1.1 s).
@@ -13,7 +13,6 @@ import numpy as np
 from nrusd.errors import ParameterError
 from nrusd.tree.leaves import BARK_BROWN, Instances, bake_instances
 from nrusd.tree.model import TreeStructure
-
 
 
 def _pyvista():
@@ -37,6 +36,32 @@ def _faces(counts: np.ndarray, indices: np.ndarray) -> np.ndarray:
     return flat
 
 
+def _polyline_cells(counts: np.ndarray) -> np.ndarray:
+    """VTK's flat line list for consecutive polylines of ``counts`` vertices."""
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    return np.concatenate([np.concatenate([[n], np.arange(s, s + n)]) for s, n in zip(starts, counts, strict=True)])
+
+
+def _new_plotter(pv, size: tuple[int, int]):
+    """An off-screen plotter with the sky-gradient background all previews share."""
+    plotter = pv.Plotter(off_screen=True, window_size=list(size))
+    plotter.set_background("lightsteelblue", top="white")
+    return plotter
+
+
+def _capture(plotter, *, title: str, font_size: int, azimuth: float, elevation: float) -> np.ndarray:
+    """Title, frame the scene from the front (+Z) turned by ``azimuth`` / ``elevation`` degrees; (H, W, 3) uint8."""
+    if title:
+        plotter.add_text(title, font_size=font_size)
+    plotter.view_xy()
+    plotter.camera.azimuth = azimuth
+    plotter.camera.elevation = elevation
+    plotter.reset_camera()
+    image = plotter.screenshot(return_img=True)
+    plotter.close()
+    return np.asarray(image[..., :3], dtype=np.uint8)
+
+
 def render_tree(
     tree: TreeStructure,
     output_path: str | os.PathLike,
@@ -47,28 +72,43 @@ def render_tree(
     azimuth: float = 30.0,
     title: str = "",
 ) -> Path:
-    """Render branches (tubes sized by radius), instanced leaves and optional tips to a PNG.
+    """Render branches (tubes sized by radius), instanced leaves and optional tips to an image file.
+
+    Works on the arrays of a grown tree before any layer is written (the
+    stage-level preview is :func:`render_geometry`); written atomically by
+    :func:`write_image`, format from the suffix.
 
     Parameters
     ----------
     tree : TreeStructure
         Radii in metres set the tube thickness (at least 1 mm).
+    output_path : path
+        Image to write, e.g. ``tree.png``.
     instances : tuple of Instances
         Leaves, flowers, fruits; baked into meshes coloured by prototype.
     tips : (K, 3) float, optional
-        Recorded tips, drawn as white spheres.
+        Recorded tips in metres, drawn as white spheres.
+    size : (width, height) int
+        Image size in pixels.
+    azimuth : float
+        Camera turn about the up axis from the front view, degrees.
+    title : str
+        Text drawn in the top-left corner.
+
+    Returns
+    -------
+    Path
+        ``output_path``.
     """
     pv = _pyvista()
-    plotter = pv.Plotter(off_screen=True, window_size=list(size))
-    plotter.set_background("lightsteelblue", top="white")
+    plotter = _new_plotter(pv, size)
     edges = tree.edges()
     radius = np.maximum(tree.radius, 1e-3)
     # one tube per thickness class: pyvista tubes take a single radius per polydata
     classes = np.digitize(radius[edges[:, 1]], np.geomspace(radius.min(), radius.max() + 1e-9, 8))
     for value in np.unique(classes):
         chosen = edges[classes == value]
-        lines = np.column_stack([np.full(len(chosen), 2), np.arange(2 * len(chosen)).reshape(-1, 2)]).ravel()
-        poly = pv.PolyData(tree.nodes[chosen.ravel()], lines=lines)
+        poly = pv.PolyData(tree.nodes[chosen.ravel()], lines=_polyline_cells(np.full(len(chosen), 2)))
         tube_radius = float(np.median(radius[chosen[:, 1]]))
         plotter.add_mesh(poly.tube(radius=tube_radius, n_sides=6), color=BARK_BROWN)
     for group in instances:
@@ -76,51 +116,29 @@ def render_tree(
             plotter.add_mesh(pv.PolyData(points, _faces(counts, indices)), color=proto.colour)
     if tips is not None and len(tips):
         plotter.add_points(np.asarray(tips), color="white", point_size=8, render_points_as_spheres=True)
-    if title:
-        plotter.add_text(title, font_size=12)
-    plotter.view_xy()
-    plotter.camera.azimuth = azimuth
-    plotter.camera.elevation = 10.0
-    plotter.reset_camera()
-    output_path = Path(output_path)
-    plotter.screenshot(str(output_path))
-    plotter.close()
-    return output_path
-
-
-def _polyline_cells(counts: np.ndarray) -> np.ndarray:
-    """VTK's flat line list for consecutive polylines of ``counts`` vertices."""
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    return np.concatenate([np.concatenate([[n], np.arange(s, s + n)]) for s, n in zip(starts, counts)])
+    image = _capture(plotter, title=title, font_size=12, azimuth=azimuth, elevation=10.0)
+    return write_image(image, output_path)
 
 
 def render_geometry(geometry, *, size: tuple[int, int] = (800, 600), title: str = "",
                     azimuth: float = 30.0, elevation: float = 15.0) -> np.ndarray:
     """Render a :class:`nrusd.usd.geometry.StageGeometry` off screen; (H, W, 3) uint8 image.
 
-    Points are spheres sized by their widths, curves tubes, meshes shaded
-    with their display colour; the camera frames the whole geometry.
+    Points are fixed-size spheres, curves tubes of their mean width (at least
+    1/1000 of the scene), meshes shaded with their display colour; the camera
+    frames the whole geometry.
     """
     pv = _pyvista()
     lo, hi = geometry.bounds()
-    plotter = pv.Plotter(off_screen=True, window_size=list(size))
-    plotter.set_background("lightsteelblue", top="white")
-    for points, widths in geometry.points:
-        plotter.add_points(points, color="orangered", point_size=max(4.0, 6.0), render_points_as_spheres=True)
+    plotter = _new_plotter(pv, size)
+    for points, _widths in geometry.points:
+        plotter.add_points(points, color="orangered", point_size=6.0, render_points_as_spheres=True)
     for vertices, counts, width in geometry.polylines:
         poly = pv.PolyData(vertices, lines=_polyline_cells(counts))
         plotter.add_mesh(poly.tube(radius=max(width / 2, 1e-3 * float(np.max(hi - lo))), n_sides=8), color=BARK_BROWN)
     for points, counts, indices, colour in geometry.meshes:
         plotter.add_mesh(pv.PolyData(points, _faces(counts, indices)), color=tuple(colour), smooth_shading=True)
-    if title:
-        plotter.add_text(title, font_size=10)
-    plotter.view_xy()
-    plotter.camera.azimuth = azimuth
-    plotter.camera.elevation = elevation
-    plotter.reset_camera()
-    image = plotter.screenshot(return_img=True)
-    plotter.close()
-    return np.asarray(image[..., :3], dtype=np.uint8)
+    return _capture(plotter, title=title, font_size=10, azimuth=azimuth, elevation=elevation)
 
 
 def write_image(image: np.ndarray, output_path: str | os.PathLike) -> Path:

@@ -65,7 +65,7 @@ def chamfer_distance(a: np.ndarray, b: np.ndarray) -> float:
 
 def tip_nodes(tree: TreeStructure) -> np.ndarray:
     """Indices of the nodes without children (the branch tips)."""
-    return np.flatnonzero(np.bincount(tree.parent[1:], minlength=tree.n_nodes) == 0)
+    return np.flatnonzero(tree.n_children() == 0)
 
 
 @dataclass(frozen=True)
@@ -80,7 +80,7 @@ class BranchStatistics:
 
 def branch_statistics(tree: TreeStructure) -> BranchStatistics:
     """Tips, branch points and the branching depth (branch points passed from the root to each tip)."""
-    n_children = np.bincount(tree.parent[1:], minlength=tree.n_nodes)
+    n_children = tree.n_children()
     is_branch_point = n_children >= 2
     depth = tree.depth()
     order = np.argsort(depth, kind="stable")

@@ -17,6 +17,15 @@ def undirected_edges(parent: np.ndarray) -> set[tuple[int, int]]:
     return {(int(min(a, b)), int(max(a, b))) for a, b in zip(parent[child], child)}
 
 
+def _parent_pair(estimated_parent: np.ndarray, true_parent: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Both parent arrays as numpy, refused unless they share one (M,) shape."""
+    estimated_parent = np.asarray(estimated_parent)
+    true_parent = np.asarray(true_parent)
+    require(estimated_parent.shape == true_parent.shape and estimated_parent.ndim == 1, ParameterError,
+            f"parent arrays must have the same (M,) shape, got {estimated_parent.shape} and {true_parent.shape}")
+    return estimated_parent, true_parent
+
+
 def edge_accuracy(estimated_parent: np.ndarray, true_parent: np.ndarray) -> float:
     """Share of true parent-child edges that the estimated skeleton recovers (undirected).
 
@@ -30,10 +39,7 @@ def edge_accuracy(estimated_parent: np.ndarray, true_parent: np.ndarray) -> floa
     -------
     float in [0, 1]; NaN when the truth has no edges.
     """
-    estimated_parent = np.asarray(estimated_parent)
-    true_parent = np.asarray(true_parent)
-    require(estimated_parent.shape == true_parent.shape and estimated_parent.ndim == 1, ParameterError,
-            f"parent arrays must have the same (M,) shape, got {estimated_parent.shape} and {true_parent.shape}")
+    estimated_parent, true_parent = _parent_pair(estimated_parent, true_parent)
     truth = undirected_edges(true_parent)
     if not truth:
         return float("nan")
@@ -41,9 +47,11 @@ def edge_accuracy(estimated_parent: np.ndarray, true_parent: np.ndarray) -> floa
 
 
 def direction_accuracy(estimated_parent: np.ndarray, true_parent: np.ndarray) -> float:
-    """Share of true edges recovered with the right parent (directed); NaN when the truth has no edges."""
-    estimated_parent = np.asarray(estimated_parent)
-    true_parent = np.asarray(true_parent)
+    """Share of true edges recovered with the right parent (directed); NaN when the truth has no edges.
+
+    Same (M,) int parent arrays as :func:`edge_accuracy`.
+    """
+    estimated_parent, true_parent = _parent_pair(estimated_parent, true_parent)
     has_parent = true_parent >= 0
     if not has_parent.any():
         return float("nan")

@@ -11,18 +11,18 @@ import numpy as np
 
 from nrusd.capture.model import LabeledTraces, Provenance
 from nrusd.errors import CaptureContentError, ParameterError, require
+from nrusd.repair.gaps import find_gaps
 from nrusd.repair.stretch import check_alpha, stretch_ratios
 from nrusd.rope.structure import RopeStructure
+from nrusd.track.tracker import CAPTURED_CODES
 
-# samples that are a captured location (wherever it came from), as opposed to synthesized ones
-CAPTURED = (Provenance.MEASURED, Provenance.SWAPPED, Provenance.RECOVERED_UNUSED)
 GAP_BANDS = ((1, 5), (5, 10), (10, 20), (20, 50), (50, 100), (100, None))
 
 
 def nearest_true_markers(traces: LabeledTraces, truth: LabeledTraces, tolerance: float) -> np.ndarray:
     """(F, M) int64: for each captured sample, the true marker within ``tolerance`` metres nearest to it, else -1."""
     identity = np.full((traces.n_frames, traces.n_markers), -1, dtype=np.int64)
-    captured = np.isin(traces.provenance, CAPTURED)
+    captured = np.isin(traces.provenance, CAPTURED_CODES)
     chunk = max(1, 4_000_000 // max(traces.n_markers * truth.n_markers, 1))
     for lo in range(0, traces.n_frames, chunk):
         out, true = traces.positions[lo : lo + chunk], truth.positions[lo : lo + chunk]
@@ -55,12 +55,6 @@ def count_label_changes(identity: np.ndarray) -> int:
     return changes
 
 
-def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
-    padded = np.concatenate([[0], mask.astype(np.int8), [0]])
-    edges = np.diff(padded)
-    return list(zip(np.nonzero(edges == 1)[0].tolist(), np.nonzero(edges == -1)[0].tolist()))
-
-
 def gap_error_by_length(traces: LabeledTraces, truth: LabeledTraces, mapping: np.ndarray) -> dict[str, dict]:
     """Error of synthesized samples against the mapped true marker, by the length of the filled run.
 
@@ -68,14 +62,15 @@ def gap_error_by_length(traces: LabeledTraces, truth: LabeledTraces, mapping: np
     """
     synthesized = np.isin(traces.provenance, list(Provenance.synthesized() - {Provenance.RECOVERED_UNUSED}))
     collected: dict[tuple, list] = {band: [] for band in GAP_BANDS}
-    for column in np.nonzero(mapping >= 0)[0]:
-        for start, stop in _runs(synthesized[:, column]):
-            error = np.linalg.norm(traces.positions[start:stop, column] - truth.positions[start:stop, mapping[column]], axis=-1)
-            error = error[np.isfinite(error)]
-            if not len(error):
-                continue
-            band = next(b for b in GAP_BANDS if stop - start >= b[0] and (b[1] is None or stop - start < b[1]))
-            collected[band].append(error)
+    mapped = np.nonzero(mapping >= 0)[0]
+    for run in find_gaps(~synthesized[:, mapped]):  # runs of synthesized samples, mapped trace by trace
+        column, start, stop = mapped[run.column], run.start, run.stop
+        error = np.linalg.norm(traces.positions[start:stop, column] - truth.positions[start:stop, mapping[column]], axis=-1)
+        error = error[np.isfinite(error)]
+        if not len(error):
+            continue
+        band = next(b for b in GAP_BANDS if run.length >= b[0] and (b[1] is None or run.length < b[1]))
+        collected[band].append(error)
     result = {}
     for (lo, hi), errors in collected.items():
         if errors:
@@ -154,7 +149,7 @@ def evaluate_traces(
     check_alpha(alpha)
     identity = nearest_true_markers(traces, truth, tolerance)
     mapping = map_traces(identity, truth.n_markers)
-    captured = np.isin(traces.provenance, CAPTURED)
+    captured = np.isin(traces.provenance, CAPTURED_CODES)
     correct = captured & (identity == mapping[None, :]) & (mapping[None, :] >= 0)
     n_captured = int(captured.sum())
     true_present = ~np.isnan(truth.positions[..., 0])

@@ -37,6 +37,7 @@ import numpy as np
 
 from nrusd.capture.model import LabeledTraces, Provenance
 from nrusd.errors import ParameterError, require
+from nrusd.repair.gaps import find_gaps
 from nrusd.repair.stretch import check_alpha, is_stretched, segments_of_traces
 from nrusd.rope.structure import RopeStructure
 
@@ -108,14 +109,8 @@ def _close_pass_events(positions: np.ndarray, columns: np.ndarray, min_dist: flo
 
 def _resume_events(present: np.ndarray, columns: np.ndarray, max_gap_len: int, first: int) -> list[tuple[int, int, int, int]]:
     """(frame, frame, x, -1) where trace x resumes, from ``first`` on, after a gap longer than ``max_gap_len``."""
-    events = []
-    for x in columns:
-        missing = np.concatenate([[0], (~present[:, x]).astype(np.int8), [0]])
-        edges = np.diff(missing)
-        for start, stop in zip(np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0]):
-            if start > 0 and stop - start > max_gap_len and stop < present.shape[0] and stop >= first:
-                events.append((int(stop), int(stop), int(x), -1))
-    return events
+    return [(gap.stop, gap.stop, int(columns[gap.column]), -1) for gap in find_gaps(present[:, columns])
+            if gap.start > 0 and gap.length > max_gap_len and first <= gap.stop < present.shape[0]]
 
 
 def _confirmed(positions: np.ndarray, structure: RopeStructure, alpha: float, frame: int, n_after: int,

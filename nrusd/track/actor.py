@@ -24,16 +24,14 @@ import numpy as np
 from nrusd.capture.model import LabeledTraces, UnlabeledFrames
 from nrusd.errors import ParameterError, require
 from nrusd.rope.structure import RopeStructure
-from nrusd.track.clustering import cluster_stationary_prefix
 from nrusd.track.structure import StructuralEstimate, structure_from_rest
 from nrusd.track.tracker import (
     TrackParams,
     TrackResult,
     agree_sources,
     assemble_result,
-    check_trackable,
     in_forward_time,
-    reverse_frames,
+    start_tracking,
     track_from_prefix,
 )
 
@@ -140,10 +138,7 @@ def track_rope_and_actor(
     -------
     SeparatedTracks
     """
-    check_trackable(frames)
-    work, permutation = reverse_frames(frames) if reverse else (frames, None)
-    n_prefix = params.stationary_frame_count(frames.rate, frames.n_frames)
-    clusters = cluster_stationary_prefix(work, n_prefix, np.asarray(params.gamma), params.min_points_for(n_prefix))
+    work, permutation, n_prefix, clusters = start_tracking(frames, params, reverse)
     ids = np.arange(clusters.n_traces)
     is_rope = selection.select(ids, clusters.means)
     structure = structure_from_rest(clusters.means, np.nonzero(is_rope)[0], params)

@@ -38,6 +38,7 @@ from nrusd.rope.structure import RopeStructure
 from nrusd.track.actor import RopeSelection, track_rope_and_actor
 from nrusd.track.structure import infer_rope_structure, structure_from_ids
 from nrusd.track.tracker import (
+    CAPTURED_CODES,
     TrackParams,
     TrackResult,
     agree_on,
@@ -48,7 +49,7 @@ from nrusd.track.tracker import (
 )
 
 # Samples a round keeps: what was measured or recovered from the input; fills are redone each round.
-KEPT_CODES = (Provenance.MEASURED, Provenance.SWAPPED, Provenance.RECOVERED_UNUSED)
+KEPT_CODES = CAPTURED_CODES
 
 
 @dataclass(frozen=True)
@@ -232,9 +233,14 @@ def label_ropes(
     return (steered[0] if len(steered) == 1 else agree_on(steered, frames)), structure
 
 
-def n_label_passes(params: TrackParams) -> int:
-    """How many times :func:`label_ropes` tracks the whole capture (for progress bars)."""
-    return 1 + len(params.consensus_variants())
+def n_label_passes(params: TrackParams, *, with_actor: bool = False) -> int:
+    """How many times labeling tracks the whole capture (for progress bars).
+
+    :func:`label_ropes` runs a plain pass and then the steered consensus
+    variants; with an actor (3.4.5, :func:`nrusd.track.track_rope_and_actor`)
+    only the variants run.
+    """
+    return len(params.consensus_variants()) + (0 if with_actor else 1)
 
 
 def _label_traces(frames, params, rope_selection, user_ropes, reverse, progress):
@@ -286,7 +292,8 @@ def reconstruct_ropes(
     traces = _drop_fills(tracked.traces)
     # Locations the consensus trackers contradict each other on stay out of 3.4.4: added back by
     # nearest neighbour they repeat the ambiguity that split the trackers (measured on the real
-    # rope DLO1/62: 94 of the 301 locations 3.4.4 added back went to the wrong trace)
+    # rope DLO1/62: 94 of the 301 locations 3.4.4 added back went to the wrong trace; since then 3.4.4's own
+    # prediction gate, UnusedParams.max_prediction_error, refuses those too)
     is_disputed = np.isin(tracked.unused_source, tracked.disputed)
     unused, _ = unused_frames(tracked.unused, is_disputed)
     disputed, _ = unused_frames(tracked.unused, ~is_disputed)

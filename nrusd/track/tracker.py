@@ -38,9 +38,12 @@ from scipy.spatial import cKDTree
 from nrusd.capture.model import LabeledTraces, Provenance, UnlabeledFrames
 from nrusd.errors import CaptureContentError, ParameterError, require
 from nrusd.rope.structure import RopeStructure
-from nrusd.track.clustering import cluster_stationary_prefix, keep_closest
+from nrusd.track.clustering import PrefixClusters, cluster_stationary_prefix, keep_closest
 from nrusd.track.forward_difference import MAX_ORDER, predict_positions, weight_table
 from nrusd.track.structure import StructuralEstimate
+
+# samples that are an input location, as measured or moved unchanged by repair (swaps 3.4.2, unused data 3.4.4)
+CAPTURED_CODES = (Provenance.MEASURED, Provenance.SWAPPED, Provenance.RECOVERED_UNUSED)
 
 ASSIGNMENTS = ("nearest", "conflicts", "optimal")
 # Beyond two frames of dead reckoning an acceleration term only amplifies the
@@ -712,6 +715,25 @@ def check_trackable(frames: UnlabeledFrames) -> None:
     require(frames.n_frames >= 2, CaptureContentError, "tracking needs at least two frames")
 
 
+def start_tracking(
+    frames: UnlabeledFrames, params: TrackParams, reverse: bool
+) -> tuple[UnlabeledFrames, np.ndarray | None, int, PrefixClusters]:
+    """Check the capture, reverse it if asked (3.5) and cluster its stationary prefix (3.4.1, first round).
+
+    Returns
+    -------
+    (work, permutation, n_prefix, clusters)
+        The capture in processing order; per point of ``work`` its index in
+        ``frames`` (None when not reversed); the number of prefix frames; the
+        prefix traces.
+    """
+    check_trackable(frames)
+    work, permutation = reverse_frames(frames) if reverse else (frames, None)
+    n_prefix = params.stationary_frame_count(frames.rate, frames.n_frames)
+    clusters = cluster_stationary_prefix(work, n_prefix, np.asarray(params.gamma), params.min_points_for(n_prefix))
+    return work, permutation, n_prefix, clusters
+
+
 def track_markers(
     frames: UnlabeledFrames,
     params: TrackParams = TrackParams(),
@@ -741,10 +763,7 @@ def track_markers(
     -------
     TrackResult
     """
-    check_trackable(frames)
-    work, permutation = reverse_frames(frames) if reverse else (frames, None)
-    n_prefix = params.stationary_frame_count(frames.rate, frames.n_frames)
-    clusters = cluster_stationary_prefix(work, n_prefix, np.asarray(params.gamma), params.min_points_for(n_prefix))
+    work, permutation, n_prefix, clusters = start_tracking(frames, params, reverse)
     bridge = segments = None
     if structure is not None:
         # Deliberate extension of the seed: 3.4.1 lets a trace jump to a marker of another rope
@@ -814,7 +833,7 @@ def match_source(traces: LabeledTraces, frames: UnlabeledFrames) -> np.ndarray:
     unused data into traces (3.4.4) without changing them, so an exact
     match of frame and coordinates recovers where each sample came from.
     """
-    copied = np.isin(traces.provenance, [Provenance.MEASURED, Provenance.SWAPPED, Provenance.RECOVERED_UNUSED])
+    copied = np.isin(traces.provenance, CAPTURED_CODES)
     frame_index, column = np.nonzero(copied)
     keys = np.concatenate([
         np.column_stack([frames.frame_of_point().astype(np.float64), frames.positions]),

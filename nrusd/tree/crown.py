@@ -27,7 +27,7 @@ from scipy.spatial import Delaunay, QhullError, cKDTree
 
 from nrusd.capture.model import UnlabeledFrames
 from nrusd.errors import CaptureContentError, ParameterError, require
-from nrusd.tree.model import TreeStructure
+from nrusd.tree.model import TreeStructure, check_fields
 
 UP = np.array([0.0, 1.0, 0.0])
 # m: no captured tree crown is this large (4.3: indoor trees under 2.5 m; laser-scanned ones reach ~12 m),
@@ -35,11 +35,6 @@ UP = np.array([0.0, 1.0, 0.0])
 MAX_CROWN_EXTENT = 50.0
 BOUNDINGS = ("hull", "boxes")
 SHAPE_TARGETS = ("root", "nearest")
-
-
-def _check_fields(params, checks: dict[str, bool]) -> None:
-    for name, ok in checks.items():
-        require(bool(ok), ParameterError, f"{name} = {getattr(params, name)!r} is out of range")
 
 
 @dataclass(frozen=True)
@@ -58,7 +53,7 @@ class TipParams:
         "help": "at most this many evenly spaced stationary frames seed the clusters (all are averaged)"})
 
     def __post_init__(self) -> None:
-        _check_fields(self, {
+        check_fields(self, {
             "min_presence": 0 < self.min_presence <= 1,
             "cluster_radius": self.cluster_radius > 0,
             "motion_tolerance": self.motion_tolerance > 0,
@@ -267,7 +262,7 @@ class FlowParams:
         "help": "steps after which a particle still flowing is joined to its nearest trunk node"})
 
     def __post_init__(self) -> None:
-        _check_fields(self, {
+        check_fields(self, {
             "n_tips": self.n_tips >= 0,
             "bounding": self.bounding in BOUNDINGS,
             "n_boxes": self.n_boxes >= 1,

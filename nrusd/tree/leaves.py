@@ -20,7 +20,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from nrusd.errors import ParameterError, require
-from nrusd.tree.model import TreeStructure
+from nrusd.tree.model import TreeStructure, check_fields
 
 UP = np.array([0.0, 1.0, 0.0])
 LEAF_GREEN = (0.25, 0.55, 0.18)
@@ -160,14 +160,13 @@ class LeafParams:
                 f"leaf_shape = {self.leaf_shape!r}: choose one of {', '.join(LEAF_SHAPES)}")
         require(self.leaf_pattern in LEAF_PATTERNS, ParameterError,
                 f"leaf_pattern = {self.leaf_pattern!r}: choose one of {', '.join(LEAF_PATTERNS)}")
-        for name, ok in {
+        check_fields(self, {
             "leaf_density": self.leaf_density >= 0 and np.isfinite(self.leaf_density),
             "leaf_size": self.leaf_size > 0 and np.isfinite(self.leaf_size),
             "leaf_start": 0 <= self.leaf_start < 1,
             "leaf_angle": 0 <= self.leaf_angle <= 90,
             "twig_radius": self.twig_radius >= 0,
-        }.items():
-            require(bool(ok), ParameterError, f"{name} = {getattr(self, name)!r} is out of range")
+        })
 
 
 @dataclass(frozen=True)

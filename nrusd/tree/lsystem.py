@@ -30,7 +30,7 @@ from scipy.spatial.transform import Rotation
 
 from nrusd.errors import CaptureContentError, ParameterError, require
 from nrusd.tree.leaves import Instances, LeafParams, make_leaf_mesh, place_leaves
-from nrusd.tree.model import TreeStructure
+from nrusd.tree.model import TreeStructure, check_fields
 from nrusd.tree.pipe import with_pipe_radii
 
 UP = np.array([0.0, 1.0, 0.0])
@@ -201,7 +201,7 @@ class LSystemParams:
 
     def __post_init__(self) -> None:
         LSystemRules.parse(self.axiom, self.rules, self.angle, self.iterations)
-        for name, ok in {
+        check_fields(self, {
             "pure_iterations": 1 <= self.pure_iterations <= 8,
             "levels": 2 <= self.levels <= 6,
             "branch_particles": self.branch_particles >= 1,
@@ -219,8 +219,7 @@ class LSystemParams:
             "flower_share": 0 <= self.flower_share <= 1,
             "fruit_share": 0 <= self.fruit_share <= 1,
             "dla_particles": self.dla_particles >= 0,
-        }.items():
-            require(bool(ok), ParameterError, f"{name} = {getattr(self, name)!r} is out of range")
+        })
 
     def user_rules(self) -> LSystemRules:
         return LSystemRules.parse(self.axiom, self.rules, self.angle, self.iterations)
@@ -466,8 +465,7 @@ def _dress_levels(tree: TreeStructure, level: np.ndarray, n_levels: int, params:
     keep = level[leaves.node] >= 2  # no leaves on the trunk
     leaves = Instances(leaves.prototypes, leaves.proto_indices[keep], leaves.positions[keep],
                        leaves.orientations[keep], leaves.scales[keep], leaves.node[keep])
-    n_children = np.bincount(tree.parent[1:], minlength=tree.n_nodes)
-    tips = np.flatnonzero(n_children == 0)
+    tips = np.flatnonzero(tree.n_children() == 0)
     instances = {"Leaves": leaves}
     for name, shape, colour, chosen, size in (
         ("Flowers", "flower", FLOWER_RED, tips[(level[tips] == n_levels) & (rng.uniform(size=len(tips)) < params.flower_share)], 0.04),

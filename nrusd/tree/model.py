@@ -10,7 +10,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from nrusd.errors import CaptureContentError, require
+from nrusd.errors import CaptureContentError, ParameterError, require
+
+
+def check_fields(params, checks: dict[str, bool]) -> None:
+    """Refuse a parameter dataclass whose named fields fail their range checks.
+
+    ``checks`` maps a field name to whether its value is in range; the first
+    failure raises a :class:`~nrusd.errors.ParameterError` naming the field and
+    its value, as the ``__post_init__`` of every tree parameter class wants.
+    """
+    for name, ok in checks.items():
+        require(bool(ok), ParameterError, f"{name} = {getattr(params, name)!r} is out of range")
 
 
 @dataclass(frozen=True)
@@ -52,6 +63,10 @@ class TreeStructure:
     @property
     def n_nodes(self) -> int:
         return len(self.nodes)
+
+    def n_children(self) -> np.ndarray:
+        """(N,) int64 number of children of every node; 0 marks a tip."""
+        return np.bincount(self.parent[1:], minlength=self.n_nodes)
 
     def children(self) -> list[list[int]]:
         """Child indices of every node, in index order."""

@@ -46,7 +46,7 @@ def pipe_radii(tree: TreeStructure, params: PipeParams | None = None) -> np.ndar
     """
     params = params or PipeParams()
     depth = tree.depth()
-    n_children = np.bincount(tree.parent[1:], minlength=tree.n_nodes)
+    n_children = tree.n_children()
     pipes = np.where(n_children == 0, params.tip_radius ** params.pipe_exponent, 0.0)
     order = np.argsort(-depth, kind="stable")
     level_starts = np.flatnonzero(np.diff(depth[order], prepend=depth[order][0] + 1))

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from nrusd.errors import ParameterError, require
-from nrusd.tree.model import TreeStructure
+from nrusd.tree.model import TreeStructure, check_fields
 from nrusd.tree.pipe import PipeParams, pipe_radii
 
 GOLDEN_ANGLE = np.pi * (3 - np.sqrt(5))  # 137.5 deg: phyllotaxis spacing of successive laterals
@@ -41,7 +41,7 @@ class ProceduralTreeParams:
     tip_radius: float = field(default=0.002, metadata={"help": "radius of every tip, metres (pipe model)"})
 
     def __post_init__(self) -> None:
-        checks = {
+        check_fields(self, {
             "height": 0 < self.height,
             "first_branch": 0 <= self.first_branch < 1,
             "n_laterals": self.n_laterals >= 0,
@@ -52,9 +52,7 @@ class ProceduralTreeParams:
             "angle_jitter": self.angle_jitter >= 0,
             "node_spacing": 0 < self.node_spacing < self.height,
             "tip_radius": self.tip_radius > 0,
-        }
-        for name, ok in checks.items():
-            require(bool(ok), ParameterError, f"{name} = {getattr(self, name)!r} is out of range")
+        })
 
 
 def _perpendicular(direction: np.ndarray, azimuth: float) -> np.ndarray:

@@ -139,8 +139,9 @@ def prune_tree(tree: TreeStructure, max_nodes: int, node_spacing: float) -> Tree
     require(max_nodes >= 2, ParameterError, f"max_nodes must be >= 2, got {max_nodes}")
     require(node_spacing >= 0, ParameterError, f"node_spacing must be >= 0, got {node_spacing}")
     # a node stays if the thickest node of its subtree is thick enough: ancestors of kept nodes stay
+    depth = tree.depth()
     subtree_max = tree.radius.copy()
-    for node in np.argsort(-tree.depth(), kind="stable"):
+    for node in np.argsort(-depth, kind="stable"):
         if node:
             subtree_max[tree.parent[node]] = max(subtree_max[tree.parent[node]], subtree_max[node])
     threshold = np.sort(subtree_max)[::-1][min(max_nodes, tree.n_nodes) - 1]
@@ -152,7 +153,7 @@ def prune_tree(tree: TreeStructure, max_nodes: int, node_spacing: float) -> Tree
     new_index = np.full(tree.n_nodes, -1, np.int64)
     nodes, parents, radii = [tree.nodes[0]], [-1], [tree.radius[0]]
     new_index[0] = 0
-    for node in np.flatnonzero(keep)[np.argsort(tree.depth()[keep], kind="stable")]:
+    for node in np.flatnonzero(keep)[np.argsort(depth[keep], kind="stable")]:
         if node == 0:
             continue
         anchor = tree.parent[node]

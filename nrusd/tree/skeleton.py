@@ -52,7 +52,8 @@ import scipy.sparse
 import scipy.sparse.csgraph
 
 from nrusd.capture.model import LabeledTraces, Provenance, UnlabeledFrames
-from nrusd.errors import CaptureContentError, ParameterError, require
+from nrusd.errors import CaptureContentError, LayerContentError, ParameterError, require
+from nrusd.tree.model import TreeStructure
 
 COSTS = ("paper", "improved")
 REPRESENTATIVES = ("rest", "mean")
@@ -117,6 +118,34 @@ class Skeleton:
         """(M - 1, 2) int64 (parent, child) pairs."""
         child = np.flatnonzero(self.parent >= 0)
         return np.stack([self.parent[child], child], axis=1)
+
+    def joint_tree(self) -> TreeStructure:
+        """The skeleton re-indexed in joint order (:func:`joint_order`), for sweeping skinned tubes.
+
+        Node ``j`` of the result is joint ``j`` at its rest position (metres), so
+        the joint indices of tubes swept along it are the UsdSkel joint indices
+        :func:`nrusd.usd.skel.define_skeleton` expects.
+        """
+        order = joint_order(self.parent, self.root)
+        joint_of = np.empty_like(order)
+        joint_of[order] = np.arange(len(order))
+        parent = self.parent[order]
+        parent_joint = np.where(parent >= 0, joint_of[np.maximum(parent, 0)], -1)
+        return TreeStructure(nodes=self.rest[order], parent=parent_joint)
+
+
+def joint_order(parent: np.ndarray, root: int) -> np.ndarray:
+    """(M,) marker columns in breadth-first order from ``root``: every parent before its children."""
+    children: list[list[int]] = [[] for _ in range(len(parent))]
+    for child, par in enumerate(parent):
+        if par >= 0:
+            children[par].append(child)
+    order = [root]
+    for node in order:
+        order.extend(children[node])
+    if len(order) != len(parent):
+        raise LayerContentError(f"skeleton parents do not form one tree from marker {root}")
+    return np.array(order, dtype=np.int64)
 
 
 def merge_split_duplicates(points: np.ndarray, distance: float) -> tuple[np.ndarray, np.ndarray]:

@@ -16,22 +16,24 @@ and an existing pair is replaced only once the new one is complete.
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
 import shutil
 import tempfile
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 from pxr import Sdf, Usd, UsdGeom, UsdUtils, Vt
 
 from nrusd.capture.model import CaptureMeta, LabeledTraces, UnlabeledFrames
-from nrusd.fileio import permission_bits
+from nrusd.capture.readers import CaptureStream, file_traces
 from nrusd.errors import CaptureContentError
+from nrusd.fileio import permission_bits
 from nrusd.usd.capture_api import apply_capture_meta
 from nrusd.usd.layer import LayerProvenance, check_output_path, create_stage, save_stage
-from nrusd.usd.layers import CAPTURE_PATH, MARKERS_PATH
+from nrusd.usd.layers import CAPTURE_PATH, MARKERS_PATH, TRACES_PATH
 from nrusd.usd.points import MARKER_WIDTH, define_markers, define_traces
 
 TOPOLOGY_NAME = "topology.usdc"
@@ -165,22 +167,34 @@ class ClipLayerWriter:
         os.replace(root_path, self.output_path)
 
 
-def write_markers_clips(
+def write_capture_clips(
+    stream: CaptureStream,
     output_path: str | os.PathLike,
-    chunks: Iterable[tuple[int, UnlabeledFrames]],
     provenance: LayerProvenance,
-    final_meta: Callable[[], CaptureMeta],
-) -> Path:
-    """Write a raw markers layer as value clips, one per chunk, stitched into ``output_path``.
+    traces_path: str | os.PathLike | None = None,
+) -> CaptureMeta:
+    """Write a capture stream's raw markers, and with ``traces_path`` its labeled traces, as value clips.
 
-    ``chunks`` yields ``(start, frames)`` as :class:`nrusd.capture.readers.CaptureStream`
-    does; ``final_meta()`` is called once they are exhausted. Returns the root
-    layer's path; its clips are in :func:`clip_folder` ``(output_path)``.
+    One chunk of ``stream`` is in memory at a time; the traces layer (read
+    with ``keep_labels``) sublayers the markers layer. Both layers or
+    neither: a failure removes what was written. Returns the stream's final
+    metadata (its ``n_frames`` and ``n_points`` are set by then).
     """
-    with ClipLayerWriter(output_path, MARKERS_PATH, provenance) as writer:
-        for start, frames in chunks:
-            writer.add_markers(start, frames)
-        return writer.finish(final_meta())
+    traces_writer = ClipLayerWriter(traces_path, TRACES_PATH, provenance) if traces_path else contextlib.nullcontext()
+    with ClipLayerWriter(output_path, MARKERS_PATH, provenance) as markers, traces_writer as traces:
+        for start, frames in stream:
+            markers.add_markers(start, frames)
+            if traces is not None:
+                traces.add_traces(start, file_traces(frames, stream.path))
+        meta = stream.meta
+        markers.finish(meta)
+        if traces is not None:
+            try:
+                traces.finish(meta, trace_names=meta.marker_names, sublayers=(str(output_path),))
+            except BaseException:
+                remove_clip_layer(output_path)  # no half of a two-file output
+                raise
+    return meta
 
 
 def remove_clip_layer(output_path: str | os.PathLike) -> None:

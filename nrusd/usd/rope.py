@@ -14,15 +14,17 @@ from pathlib import Path
 import numpy as np
 from pxr import Sdf, Usd, UsdGeom, UsdShade, Vt
 
-from nrusd.capture.model import CaptureMeta
+from nrusd.capture.model import CaptureMeta, LabeledTraces, UnlabeledFrames
 from nrusd.errors import LayerContentError
 from nrusd.usd.capture_api import apply_capture_meta
 from nrusd.usd.curves import define_curves, read_curves
 from nrusd.usd.layer import LayerProvenance, create_stage, save_stage
-from nrusd.usd.layers import CAPTURE_PATH
+from nrusd.usd.layers import CAPTURE_PATH, TRACES_PATH, UNUSED_PATH
+from nrusd.usd.points import define_markers, define_traces
 
 ROPES_PATH = "/Capture/Ropes"
 RIBBON_STRIP_PATH = "/Capture/RibbonStrip"
+ACTOR_PATH = "/Capture/Actor"
 MATERIAL_PATH = "/Capture/Looks/RibbonMaterial"
 
 
@@ -133,11 +135,18 @@ def write_rope_layer(
     strip: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None,
     texture: str | None = None,
     sublayers: tuple[str, ...] = (),
+    traces: LabeledTraces | None = None,
+    per_trace: dict[str, np.ndarray] | None = None,
+    unused: UnlabeledFrames | None = None,
+    actor_traces: LabeledTraces | None = None,
 ):
     """Write ``/Capture/Ropes`` (and ``/Capture/RibbonStrip`` with ``strip``) atomically; returns the path.
 
     ``strip`` is the 4-tuple of ``nrusd.rope.curves.ribbon_strip``; ``texture``
-    an image path for its material, relative to the output layer.
+    an image path for its material, relative to the output layer. The rope
+    chain's result ('nrusd rope') also goes here: ``traces`` (with its
+    ``per_trace`` arrays) as ``/Capture/Traces``, ``unused`` as
+    ``/Capture/Unused`` and ``actor_traces`` as ``/Capture/Actor``.
     """
     if texture and not (Path(output_path).resolve().parent / texture).is_file():
         raise LayerContentError(f"{output_path}: texture {texture} not found (paths are relative to the output layer)")
@@ -145,9 +154,15 @@ def write_rope_layer(
     stage = create_stage(output_path, rate=meta.rate, start=0, end=n_frames - 1, provenance=provenance,
                          sublayers=sublayers)
     apply_capture_meta(stage.GetPrimAtPath(CAPTURE_PATH), meta)
+    if traces is not None:
+        define_traces(stage, TRACES_PATH, traces, per_trace=per_trace)
+    if unused is not None:
+        define_markers(stage, UNUSED_PATH, unused)
     define_rope_curves(stage, ROPES_PATH, points, curve_vertex_counts, widths, normals)
     if strip is not None:
         define_ribbon_strip(stage, RIBBON_STRIP_PATH, *strip, texture=texture)
+    if actor_traces is not None:
+        define_traces(stage, ACTOR_PATH, actor_traces)
     return save_stage(stage, output_path)
 
 

@@ -25,26 +25,14 @@ import numpy as np
 from pxr import Gf, Sdf, Tf, Usd, UsdGeom, UsdSkel, Vt
 
 from nrusd.errors import LayerContentError
+from nrusd.tree.skeleton import joint_order
 from nrusd.tree.tubes import N_INFLUENCES, TubeMesh
+from nrusd.usd.tree import define_mesh
 
 SKEL_ROOT_PATH = "/Tree"
 SKELETON_PATH = "/Tree/Skeleton"
 ANIMATION_PATH = "/Tree/Skeleton/Motion"
 BRANCHES_PATH = "/Tree/Branches"
-
-
-def joint_order(parent: np.ndarray, root: int) -> np.ndarray:
-    """(M,) marker columns in breadth-first order from ``root``: every parent before its children."""
-    children: list[list[int]] = [[] for _ in range(len(parent))]
-    for child, par in enumerate(parent):
-        if par >= 0:
-            children[par].append(child)
-    order = [root]
-    for node in order:
-        order.extend(children[node])
-    if len(order) != len(parent):
-        raise LayerContentError(f"skeleton parents do not form one tree from marker {root}")
-    return np.array(order, dtype=np.int64)
 
 
 def _joint_paths(names: list[str], parent: np.ndarray, order: np.ndarray) -> list[str]:
@@ -118,7 +106,7 @@ def define_skeleton(
     positions : (F, M, 3) float
         Captured motion, NaN gaps (filled for playback, see the module notes).
     tubes : TubeMesh, optional
-        Geometry whose ``joint_indices`` are **joint** indices (breadth-first order, see :func:`joint_order`).
+        Geometry whose ``joint_indices`` are **joint** indices (breadth-first order, see :func:`nrusd.tree.skeleton.joint_order`).
     """
     n_markers = len(names)
     parent = np.asarray(parent, dtype=np.int64)
@@ -167,14 +155,8 @@ def define_skeleton(
     UsdSkel.BindingAPI.Apply(skeleton.GetPrim()).CreateAnimationSourceRel().SetTargets([animation.GetPath()])
 
     if tubes is not None and tubes.n_vertices:
-        mesh = UsdGeom.Mesh.Define(stage, BRANCHES_PATH)
-        mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(tubes.points))
-        mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(tubes.face_vertex_counts))
-        mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(tubes.face_vertex_indices))
-        mesh.CreateNormalsAttr(Vt.Vec3fArray.FromNumpy(tubes.normals))
-        mesh.SetNormalsInterpolation(UsdGeom.Tokens.vertex)
-        mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
-        mesh.CreateExtentAttr(Vt.Vec3fArray.FromNumpy(np.stack([tubes.points.min(0), tubes.points.max(0)])))
+        mesh = define_mesh(stage, BRANCHES_PATH, tubes.points, tubes.face_vertex_counts, tubes.face_vertex_indices,
+                           normals=tubes.normals)
         UsdGeom.PrimvarsAPI(mesh).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.vertex).Set(
             Vt.Vec2fArray.FromNumpy(tubes.uvs))
         binding = UsdSkel.BindingAPI.Apply(mesh.GetPrim())

@@ -25,6 +25,7 @@ from pxr import Sdf, Usd, UsdGeom, Vt
 from nrusd.errors import LayerContentError, ParameterError
 from nrusd.tree.leaves import BARK_BROWN, Instances, bake_instances
 from nrusd.tree.model import TreeStructure
+from nrusd.tree.tubes import TubeMesh
 from nrusd.usd.curves import define_curves, read_curves
 from nrusd.usd.layer import LayerProvenance, create_stage, save_stage
 
@@ -54,7 +55,7 @@ class TreeGeometry:
 
     tree: TreeStructure
     instances: dict[str, Instances] = field(default_factory=dict)
-    tubes: object = None
+    tubes: TubeMesh | None = None
     curve_colours: np.ndarray | None = None
     captured_tips: np.ndarray | None = None
 
@@ -70,7 +71,25 @@ def _colour(prim_schema, colours, interpolation=UsdGeom.Tokens.constant) -> None
     primvar.Set(Vt.Vec3fArray.FromNumpy(np.asarray(colours, dtype=np.float32).reshape(-1, 3)))
 
 
-def _define_mesh(stage: Usd.Stage, prim_path: str, points, counts, indices, colour, normals=None) -> UsdGeom.Mesh:
+def define_mesh(stage: Usd.Stage, prim_path: str, points, counts, indices, colour=None, *, normals=None,
+                double_sided: bool = False) -> UsdGeom.Mesh:
+    """Author a polygon Mesh (no subdivision) with its extent; nothing is authored if ``points`` are bad.
+
+    Parameters
+    ----------
+    points : (P, 3) float
+        Vertex positions, metres; must be non-empty and finite.
+    counts : (K,) int
+        Vertices of each face.
+    indices : (sum(counts),) int
+        Face vertex indices into ``points``.
+    colour : (3,) float or None
+        Constant ``displayColor``; None authors none (a skinned mesh takes its look downstream).
+    normals : (P, 3) float or None
+        Vertex-interpolated normals.
+    double_sided : bool
+        Leaves are seen from both sides.
+    """
     points = np.asarray(points, dtype=np.float64)
     if len(points) == 0 or not np.isfinite(points).all():
         raise LayerContentError(f"{prim_path}: mesh points are empty or not finite")
@@ -83,7 +102,10 @@ def _define_mesh(stage: Usd.Stage, prim_path: str, points, counts, indices, colo
         mesh.CreateNormalsAttr(Vt.Vec3fArray.FromNumpy(np.asarray(normals, dtype=np.float64)))
         mesh.SetNormalsInterpolation(UsdGeom.Tokens.vertex)
     mesh.CreateExtentAttr(Vt.Vec3fArray.FromNumpy(np.stack([points.min(0), points.max(0)])))
-    _colour(mesh, colour)
+    if colour is not None:
+        _colour(mesh, colour)
+    if double_sided:
+        mesh.CreateDoubleSidedAttr(True)
     return mesh
 
 
@@ -104,16 +126,15 @@ def define_instances(stage: Usd.Stage, prim_path: str, instances: Instances, *, 
     if as_mesh:
         group = UsdGeom.Xform.Define(stage, prim_path)
         for proto, points, counts, indices in bake_instances(instances):
-            mesh = _define_mesh(stage, f"{prim_path}/{proto.name}", points, counts, indices, proto.colour)
-            mesh.CreateDoubleSidedAttr(True)
+            define_mesh(stage, f"{prim_path}/{proto.name}", points, counts, indices, proto.colour, double_sided=True)
         return group.GetPrim()
     instancer = UsdGeom.PointInstancer.Define(stage, prim_path)
     UsdGeom.Scope.Define(stage, f"{prim_path}/Prototypes")
     targets = []
     for proto in instances.prototypes:
         path = f"{prim_path}/Prototypes/{proto.name}"
-        mesh = _define_mesh(stage, path, proto.points, proto.face_vertex_counts, proto.face_vertex_indices, proto.colour)
-        mesh.CreateDoubleSidedAttr(True)
+        define_mesh(stage, path, proto.points, proto.face_vertex_counts, proto.face_vertex_indices, proto.colour,
+                    double_sided=True)
         targets.append(Sdf.Path(path))
     instancer.CreatePrototypesRel().SetTargets(targets)
     instancer.CreateProtoIndicesAttr(Vt.IntArray.FromNumpy(instances.proto_indices.astype(np.int32)))
@@ -150,7 +171,7 @@ def define_tree(stage: Usd.Stage, prim_path: str, geometry: TreeGeometry, *, mes
         _colour(curves, geometry.curve_colours, UsdGeom.Tokens.uniform)
     tubes = geometry.tubes
     if tubes is not None and len(tubes.points):
-        _define_mesh(stage, f"{prim_path}/BranchMesh", tubes.points, tubes.face_vertex_counts,
+        define_mesh(stage, f"{prim_path}/BranchMesh", tubes.points, tubes.face_vertex_counts,
                      tubes.face_vertex_indices, BARK_BROWN, normals=tubes.normals)
     for name, instances in geometry.instances.items():
         if instances.n_instances:
@@ -263,6 +284,7 @@ __all__ = [
     "TreeRead",
     "branch_curves",
     "define_instances",
+    "define_mesh",
     "define_tree",
     "read_tree",
     "select_shape",

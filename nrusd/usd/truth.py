@@ -25,7 +25,7 @@ from nrusd.capture.rigs.scene import RopeScene, SyntheticScene
 from nrusd.errors import LayerContentError, ParameterError, require
 from nrusd.fileio import removed_on_failure
 from nrusd.usd.capture_api import apply_capture_meta
-from nrusd.usd.curves import define_curves
+from nrusd.usd.curves import define_curves, read_curves
 from nrusd.usd.layer import LayerProvenance, create_stage, open_stage, save_stage
 from nrusd.usd.layers import CAPTURE_PATH, write_markers_layer, write_traces_layer
 
@@ -60,7 +60,7 @@ def write_scene(scene: SyntheticScene, out_dir: str | os.PathLike, provenance: L
     Writers of other packages (e.g. tree scenes) are registered when this
     module is imported (tree scenes: :mod:`nrusd.usd.tree_truth`, imported below).
     """
-    return write_capture_layers(scene, _check_dir(out_dir), provenance)
+    return write_capture_layers(scene, check_scene_dir(out_dir), provenance)
 
 
 def register_scene_writer(scene_type: type, writer) -> None:
@@ -68,7 +68,8 @@ def register_scene_writer(scene_type: type, writer) -> None:
     write_scene.register(scene_type)(writer)
 
 
-def _check_dir(out_dir: str | os.PathLike) -> Path:
+def check_scene_dir(out_dir: str | os.PathLike) -> Path:
+    """``out_dir`` as a Path; ParameterError unless it is an existing folder (scene writers write into it)."""
     out_dir = Path(out_dir)
     require(out_dir.is_dir(), ParameterError, f"{out_dir}: output folder does not exist")
     return out_dir
@@ -76,7 +77,7 @@ def _check_dir(out_dir: str | os.PathLike) -> Path:
 
 @write_scene.register
 def _write_rope_scene(scene: RopeScene, out_dir: str | os.PathLike, provenance: LayerProvenance) -> list[Path]:
-    out_dir = _check_dir(out_dir)
+    out_dir = check_scene_dir(out_dir)
     per_trace = {"rope": scene.rope_of_trace.astype(np.int64),
                  "orderAlongRope": scene.order_along_rope.astype(np.int64)}
     written = write_capture_layers(scene, out_dir, provenance, per_trace=per_trace)
@@ -112,24 +113,18 @@ def write_rope_curves_layer(
 def read_rope_curves(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | None]:
     """(curves (F, C, K, 3), normals (F, C, K, 3) or None) from a curves.usd written by :func:`write_scene`."""
     stage = open_stage(path)
-    prim = stage.GetPrimAtPath(ROPES_PATH)
-    if not prim or not prim.IsA(UsdGeom.BasisCurves):
-        raise LayerContentError(f"{path}: no BasisCurves at {ROPES_PATH}")
-    curves = UsdGeom.BasisCurves(prim)
-    counts = np.asarray(curves.GetCurveVertexCountsAttr().Get(), dtype=np.int64)
+    points, counts = read_curves(stage, ROPES_PATH)
     require(len(counts) > 0 and bool(np.all(counts == counts[0])), LayerContentError,
             f"{path}: {ROPES_PATH} curves differ in vertex count")
-
-    def samples(attr) -> np.ndarray | None:
-        times = attr.GetTimeSamples()
-        if not times:
-            return None
-        stacked = np.stack([np.asarray(attr.Get(t), dtype=np.float64) for t in times])
-        return stacked.reshape(len(times), len(counts), int(counts[0]), 3)
-
-    points = samples(curves.GetPointsAttr())
-    require(points is not None, LayerContentError, f"{path}: {ROPES_PATH} has no time-sampled points")
-    return points, samples(curves.GetNormalsAttr())
+    require(points.ndim == 3, LayerContentError, f"{path}: {ROPES_PATH} has no time-sampled points")
+    n_curves, n_samples = len(counts), int(counts[0])
+    normals_attr = UsdGeom.BasisCurves(stage.GetPrimAtPath(ROPES_PATH)).GetNormalsAttr()
+    times = normals_attr.GetTimeSamples()
+    normals = None
+    if times:
+        normals = np.stack([np.asarray(normals_attr.Get(t), dtype=np.float64) for t in times])
+        normals = normals.reshape(len(times), n_curves, n_samples, 3)
+    return points.reshape(len(points), n_curves, n_samples, 3), normals
 
 
 # the writers of other scene types register themselves when imported

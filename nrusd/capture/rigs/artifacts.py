@@ -15,7 +15,7 @@ not by the cameras, so they are no artifact of the rig.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -94,14 +94,6 @@ class ArtifactParams:
     def none(cls) -> ArtifactParams:
         """A perfectly clean capture: no gaps, ghosts, jitter, duplicates or dropped frames."""
         return cls(gap_rate=0.0, ghost_rate=0.0, jitter_std=0.0, split_rate=0.0, empty_frame_rate=0.0)
-
-    @property
-    def is_clean(self) -> bool:
-        return all(getattr(self, name) == 0 for name in
-                   ("gap_rate", "ghost_rate", "jitter_std", "split_rate", "empty_frame_rate"))
-
-
-ARTIFACT_FIELDS = tuple(item.name for item in fields(ArtifactParams))
 
 
 def draw_gap_lengths(n_gaps: int, params: ArtifactParams, rng: np.random.Generator) -> np.ndarray:

@@ -106,6 +106,11 @@ class TreeScene(SyntheticScene):
         return np.asarray(self.wind.direction)
 
 
+def _n_children(tree: TreeStructure) -> np.ndarray:
+    """(N,) int64 number of children of every node; 0 marks a branch tip."""
+    return np.bincount(tree.parent[1:], minlength=tree.n_nodes)
+
+
 def _chain_orders(tree: TreeStructure) -> tuple[list[np.ndarray], np.ndarray]:
     """Chains of ``tree.branches()`` and the branch order of each (0 = trunk)."""
     chains = tree.branches()
@@ -149,8 +154,7 @@ def place_tip_markers(tree: TreeStructure, n_tips: int) -> np.ndarray:
     Tips are the nodes with no children; the first pick is the tip farthest
     from the crown's centre, each next one the tip farthest from all picked.
     """
-    n_children = np.bincount(tree.parent[1:], minlength=tree.n_nodes)
-    tips = np.flatnonzero(n_children == 0)
+    tips = np.flatnonzero(_n_children(tree) == 0)
     require(len(tips) >= n_tips, ParameterError, f"the tree has {len(tips)} tips, fewer than n_tips = {n_tips}")
     points = tree.nodes[tips]
     centre = points.mean(axis=0)
@@ -274,9 +278,9 @@ def make_tree_scene(
     sway = simulate_sway(modes, wind, n_frames, CAPTURE_RATE, wind_direction=direction)
     times = np.arange(n_frames) / CAPTURE_RATE
 
+    n_children = _n_children(tree)
     if layout == "branches":
         marker_node = place_branch_markers(tree)
-        n_children = np.bincount(tree.parent[1:], minlength=tree.n_nodes)
         kind = np.where(n_children[marker_node] == 0, TIP, BRANCH)
     else:
         marker_node = place_tip_markers(tree, n_tips)
@@ -285,7 +289,7 @@ def make_tree_scene(
     positions = sway.positions[:, marker_node]
     names = [f"{MARKER_KINDS[k]}{index:03d}" for index, k in enumerate(kind)]
     if n_leaves:
-        tips = np.flatnonzero(np.bincount(tree.parent[1:], minlength=tree.n_nodes) == 0)
+        tips = np.flatnonzero(n_children == 0)
         twigs = np.sort(motion_rng.choice(tips, size=min(n_leaves, len(tips)), replace=False))
         leaf_positions = _leaf_paths(tree, sway.positions, twigs, wind, CAPTURE_RATE, motion_rng)
         first = len(marker_node)
