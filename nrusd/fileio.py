@@ -38,8 +38,6 @@ def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
         raise
 
 
-
-
 @contextlib.contextmanager
 def removed_on_failure(paths: list) -> Iterator[None]:
     """Remove the files in ``paths`` if the block fails: no half of a multi-file output.

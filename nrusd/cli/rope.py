@@ -33,6 +33,7 @@ examples:
   nrusd rope ropes_markers.usd -o ropes.usd --swap-method brute --max-rounds 5 --swap-alpha 0.1
 """
 
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from nrusd.cli.common import add_output_arg, add_parameter_args, add_params_file_arg, add_progress_arg
     from nrusd.cli.repair import add_repair_args
