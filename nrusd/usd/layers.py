@@ -8,8 +8,10 @@ compose over their inputs): ``/Capture`` (Xform, kind component, with
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 
 import numpy as np
+from pxr import Usd
 
 from nrusd.capture.model import LabeledTraces, UnlabeledFrames
 from nrusd.errors import CaptureContentError
@@ -24,13 +26,21 @@ UNUSED_PATH = "/Capture/Unused"
 
 
 def write_markers_layer(
-    output_path: str | os.PathLike, frames: UnlabeledFrames, provenance: LayerProvenance
+    output_path: str | os.PathLike,
+    frames: UnlabeledFrames,
+    provenance: LayerProvenance,
+    author_capture: Callable[[Usd.Prim], None] | None = None,
 ):
-    """Write the raw unlabeled markers layer (``/Capture/Markers``); returns the path."""
+    """Write the raw unlabeled markers layer (``/Capture/Markers``); returns the path.
+
+    ``author_capture`` may add further metadata to the ``/Capture`` prim before the save.
+    """
     if frames.n_points == 0:
         raise CaptureContentError("the capture has no marker positions in any frame")
     stage = create_stage(output_path, rate=frames.rate, start=0, end=frames.n_frames - 1, provenance=provenance)
     apply_capture_meta(stage.GetPrimAtPath(CAPTURE_PATH), frames.meta)
+    if author_capture is not None:
+        author_capture(stage.GetPrimAtPath(CAPTURE_PATH))
     define_markers(stage, MARKERS_PATH, frames)
     return save_stage(stage, output_path)
 

@@ -27,7 +27,7 @@ from nrusd.capture.rigs.tree_scenes import TreeScene
 from nrusd.fileio import removed_on_failure
 from nrusd.usd.capture_api import apply_capture_meta
 from nrusd.usd.curves import define_curves
-from nrusd.usd.layer import LayerProvenance, create_stage, open_stage, save_stage
+from nrusd.usd.layer import LayerProvenance, create_stage, save_stage
 from nrusd.usd.layers import CAPTURE_PATH
 from nrusd.usd.truth import check_scene_dir, register_scene_writer, write_capture_layers
 
@@ -91,11 +91,10 @@ def write_tree_truth_layer(output_path: str | os.PathLike, scene: TreeScene, pro
 def write_tree_scene(scene: TreeScene, out_dir: str | os.PathLike, provenance: LayerProvenance) -> list[Path]:
     """markers.usd (with the fan metadata), truth.usd (with the per-trace truth), tree.usd; all or nothing."""
     out_dir = check_scene_dir(out_dir)
-    written = write_capture_layers(scene, out_dir, provenance, per_trace=tree_per_trace(scene))
+    written = write_capture_layers(
+        scene, out_dir, provenance, per_trace=tree_per_trace(scene),
+        author_capture=lambda prim: author_fan(prim, scene.fan_position, scene.wind_direction))
     with removed_on_failure(written):
-        markers = open_stage(written[0])
-        author_fan(markers.GetPrimAtPath(CAPTURE_PATH), scene.fan_position, scene.wind_direction)
-        save_stage(markers, written[0])
         written.append(write_tree_truth_layer(out_dir / TREE_FILE, scene, provenance, sublayers=(str(written[1]),)))
     return written
 

@@ -38,13 +38,15 @@ def write_capture_layers(
     out_dir: Path,
     provenance: LayerProvenance,
     per_trace: dict[str, np.ndarray] | None = None,
+    author_capture=None,
 ) -> list[Path]:
     """Write markers.usd and truth.usd (sublayering markers.usd) into ``out_dir``; returns both paths.
 
     ``per_trace`` maps a name to an ``(M,)`` int or float array stored on the
-    truth traces prim as ``nrusd:trace:<name>``.
+    truth traces prim as ``nrusd:trace:<name>``; ``author_capture(prim)`` may add
+    scene metadata to markers.usd's ``/Capture`` prim.
     """
-    markers = write_markers_layer(out_dir / MARKERS_FILE, scene.frames, provenance)
+    markers = write_markers_layer(out_dir / MARKERS_FILE, scene.frames, provenance, author_capture)
     written = [markers]
     with removed_on_failure(written):
         written.append(write_traces_layer(out_dir / TRUTH_FILE, scene.truth, provenance,
