@@ -3,12 +3,23 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.interpolate import CubicSpline
+from test_repair_stretch import make_swinging_ropes
 
 from nrusd.capture.model import LabeledTraces, Provenance
 from nrusd.errors import ParameterError
-from nrusd.repair.gaps import GapParams, fill_gaps, find_gaps, midpoint_estimate, order_gaps
+from nrusd.repair.gaps import (
+    SPLINE_KNOTS,
+    GapParams,
+    _GapFiller,
+    _rotate_by_triangles,
+    _spline_weights,
+    fill_gaps,
+    find_gaps,
+    midpoint_estimate,
+    order_gaps,
+)
 from nrusd.repair.stretch import is_stretched
-from test_repair_stretch import make_swinging_ropes
 
 
 def cut(truth: LabeledTraces, *gaps: tuple[int, int, int]) -> LabeledTraces:
@@ -161,3 +172,47 @@ def test_traces_on_no_rope_get_only_interior_gaps_filled_linearly(ropes):
 def test_bad_gap_parameters_name_the_parameter(changes):
     with pytest.raises(ParameterError, match=next(iter(changes))):
         GapParams(**changes)
+
+
+@pytest.mark.parametrize("known", [(-1, 6), (-2, -1, 6), (-2, -1, 6, 7), (-1, 6, 7), tuple(range(-9, 0)) + tuple(range(6, 15))])
+def test_spline_weights_reproduce_scipys_not_a_knot_cubic_spline(known):
+    # up to four points the weights are Lagrange's, beyond they come from a B-spline fit: both must be CubicSpline
+    values = np.random.default_rng(1).normal(size=(len(known), 5))
+    expected = CubicSpline(np.array(known, float), values, axis=0)(np.arange(6.0))
+    np.testing.assert_allclose(_spline_weights(known, 6) @ values, expected, rtol=0, atol=1e-12)
+
+
+def test_spline_knots_far_from_a_gap_do_not_matter():
+    # the reason held splines keep only SPLINE_KNOTS known frames on each side of a gap
+    frames = np.r_[-120:0, 30:150]
+    values = np.sin(frames / 7.0)[:, None] * np.array([[1.0, 0.3, -0.5]]) + 0.01 * np.random.default_rng(2).normal(size=(240, 3))
+    full = CubicSpline(frames, values, axis=0)(np.arange(30.0))
+    near = np.abs(frames - np.where(frames < 0, -1, 30)) < SPLINE_KNOTS
+    truncated = _spline_weights(tuple(frames[near].tolist()), 30) @ values[near]
+    np.testing.assert_allclose(truncated, full, rtol=0, atol=1e-9)
+
+
+def test_closed_form_rigid_fit_is_kabschs_svd_solution():
+    rng = np.random.default_rng(4)
+    reference = rng.normal(size=(200, 3, 3))
+    current = reference @ np.linalg.qr(rng.normal(size=(200, 3, 3)))[0] + 0.3 * rng.normal(size=(200, 3, 3))
+    current[:20] = reference[:20] * [1, 1, -1]  # mirrored triangles: the best proper rotation, not the reflection
+    reference -= reference.mean(axis=1, keepdims=True)
+    current -= current.mean(axis=1, keepdims=True)
+    vectors = rng.normal(size=(200, 3))
+    u, _, vt = np.linalg.svd(np.einsum("nki,nkj->nij", current, reference))
+    u[:, :, -1] *= np.sign(np.linalg.det(u @ vt))[:, None]
+    expected = np.einsum("nij,nj->ni", u @ vt, vectors)
+    np.testing.assert_allclose(_rotate_by_triangles(reference, current, vectors), expected, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("later", [300, 100])  # far apart: one batch; near: the second must see the first filled
+def test_batched_gaps_fill_as_one_after_the_other(ropes, later, monkeypatch):
+    # equal-length large gaps that cannot read each other's frames are estimated in one batch: the result
+    # must be that of filling them one at a time in the seed's order
+    truth, structure = ropes
+    holey = cut(truth, (2, 40, 70), (3, later, later + 30), (7, later, later + 30))
+    batched = fill_gaps(holey, structure)
+    monkeypatch.setattr(_GapFiller, "read_span", lambda self, length: holey.n_frames)  # every gap sees every other
+    in_turn = fill_gaps(holey, structure)
+    np.testing.assert_allclose(batched.positions, in_turn.positions, rtol=0, atol=1e-12)

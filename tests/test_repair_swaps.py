@@ -114,3 +114,21 @@ def test_a_swap_the_tracker_undid_itself_is_repaired_only_while_it_lasted(method
     assert report.n_swaps == 1
     np.testing.assert_allclose(repaired.positions, truth.positions)
     assert (repaired.provenance[100:] == Provenance.MEASURED).all()
+
+
+def test_close_pass_search_finds_exactly_the_pairs_closer_than_min_dist():
+    from nrusd.repair.swaps import _close_pairs
+
+    rng = np.random.default_rng(4)
+    positions = rng.uniform(-0.1, 0.1, (300, 12, 3))
+    # four markers stacked straight down 2.5 cm apart and two side by side: lined up along the axes
+    positions[:, :4] = rng.normal(0, 0.002, (300, 1, 3)) + np.arange(4)[:, None] * [0.0, -0.025, 0.0]
+    positions[:, 4:6] = [0.0, 0.3, 0.0] + np.arange(2)[:, None] * [0.029, 0.0, 0.0] + rng.normal(0, 0.0005, (300, 2, 3))
+    positions[rng.random((300, 12)) < 0.1] = np.nan
+    columns = np.array([7, 0, 3, 5, 1, 11, 4, 2, 9])
+    frames, i, j = _close_pairs(positions, columns, 0.03)
+    block = positions[:, columns]
+    distance = np.linalg.norm(block[:, :, None] - block[:, None, :], axis=-1)
+    expected = np.nonzero((np.nan_to_num(distance, nan=np.inf) < 0.03) & np.triu(np.ones((9, 9), bool), 1))
+    assert len(expected[0]) > 300  # the stacked markers are close in every frame both are seen
+    assert sorted(zip(frames.tolist(), i.tolist(), j.tolist())) == sorted(zip(*(e.tolist() for e in expected)))

@@ -5,11 +5,11 @@ import dataclasses
 
 import numpy as np
 import pytest
+from test_repair_stretch import make_swinging_ropes
 
 from nrusd.capture.model import LabeledTraces, Provenance, UnlabeledFrames
 from nrusd.errors import CaptureContentError, ParameterError
 from nrusd.repair.unused import UnusedParams, add_unused
-from test_repair_stretch import make_swinging_ropes
 
 
 def cloud(n_frames: int, points: dict[int, list[np.ndarray]], meta) -> UnlabeledFrames:
@@ -108,3 +108,17 @@ def test_an_unobserved_marker_does_not_take_its_missing_neighbours_location(rope
     filled, remaining = add_unused(traces, own, structure)
     assert (filled.provenance[60:80, 4] == Provenance.RECOVERED_UNUSED).all() and remaining.n_points == 0
     np.testing.assert_array_equal(filled.positions[60:80, 4], truth.positions[60:80, 4])
+
+
+def test_long_gaps_of_rope_neighbours_are_refilled_from_both_ends(ropes):
+    truth, structure = ropes
+    positions = truth.positions.copy()
+    positions[40:100, [2, 3]] = np.nan  # neighbours on one rope, 60 frames: 30 rounds from each end
+    positions[60:62, 7] = np.nan  # and a short gap on the other rope
+    traces = LabeledTraces.from_positions(positions, truth.meta)
+    points = {f: [truth.positions[f, c] for c in (2, 3, 7) if np.isnan(positions[f, c, 0])] for f in range(40, 100)}
+    unused = cloud(truth.n_frames, points, truth.meta)
+    filled, remaining = add_unused(traces, unused, structure)
+    assert remaining.n_points == 0
+    np.testing.assert_array_equal(filled.positions, truth.positions)
+    assert (filled.provenance[40:100, [2, 3]] == Provenance.RECOVERED_UNUSED).all()

@@ -29,8 +29,13 @@ from nrusd.track import (
     track_rope_and_actor,
 )
 from nrusd.track.forward_difference import predict_series
-from nrusd.track.tracker import CAPTURED_CODES, FrameLocations, agree_on
 from nrusd.track.structure import order_along_rope
+from nrusd.track.tracker import (
+    CAPTURED_CODES,
+    FrameLocations,
+    agree_on,
+    track_from_prefix,
+)
 
 
 def measured_count(traces: LabeledTraces) -> int:
@@ -94,6 +99,24 @@ def test_prefix_clustering_finds_every_marker_and_sends_short_clusters_to_unused
     # nothing lost: every prefix location is in a kept trace or unused
     n_in_traces = int((clusters.source >= 0).sum())
     assert n_in_traces + len(clusters.unused) == noisy.frame_offsets[prefix]
+
+
+def test_split_duplicate_in_the_prefix_is_one_trace_and_its_copy_is_unused():
+    frames, truth, _ = swinging_ropes(1, 2.0)
+    prefix = int(RATE)
+    # marker 0 reconstructed twice, 3 mm apart, in 80 of the 100 prefix frames (2.4.1 split duplicate)
+    copy = truth.positions[0, 0] + [0.003, 0.0, 0.0]
+    chunks = [np.concatenate([frames.frame(i), [copy]]) if 10 <= i < 90 else frames.frame(i)
+              for i in range(frames.n_frames)]
+    split = UnlabeledFrames.from_frames(chunks, frames.meta)
+    copies = split.frame_offsets[10:90] + split.counts[10:90] - 1
+    both = cluster_stationary_prefix(split, prefix, np.full(3, 0.02), min_points=25)
+    assert both.n_traces == truth.n_markers + 1
+    merged = cluster_stationary_prefix(split, prefix, np.full(3, 0.02), min_points=25, duplicate_distance=0.008)
+    assert merged.n_traces == truth.n_markers
+    np.testing.assert_allclose(np.sort(merged.means, axis=0), np.sort(truth.positions[0], axis=0), atol=1e-9)
+    assert set(copies) <= set(merged.unused)
+    assert int((merged.source >= 0).sum()) + len(merged.unused) == split.frame_offsets[prefix]
 
 
 def test_prefix_that_is_not_stationary_is_refused():
@@ -403,3 +426,26 @@ def test_consensus_keeps_only_what_every_labeling_agrees_on_and_loses_nothing():
         assert len(set(column)) > 1 or len(set(others[others >= 0])) > 1
     scores = [score_labeling(result.source, frames.labels).accuracy for result in results]
     assert score_labeling(agreed.source, frames.labels).accuracy >= max(scores)
+
+
+@pytest.mark.parametrize("reverse", [False, True])
+def test_lockstep_consensus_equals_the_variants_tracked_one_by_one(reverse):
+    # the variants share one pass (stacked traces); each must label exactly as it does alone
+    frames, _, _ = swinging_ropes(18, 3.0, gap_rate=0.5, ghost_rate=20.0, jitter=0.0005, tempo=3.0, spacing=0.12,
+                                  rope_gap=0.12)
+    if reverse:
+        frames = UnlabeledFrames.from_frames([frames.frame(i) for i in range(frames.n_frames)][::-1], frames.meta)
+    for params in (TrackParams(), TrackParams(order=3, adaptive_order=True), TrackParams(assignment="optimal")):
+        alone = agree_on([track_markers(frames, variant, reverse=reverse) for variant in params.consensus_variants()],
+                         frames)
+        together = track_markers(frames, params, reverse=reverse, consensus=True)
+        np.testing.assert_array_equal(together.source, alone.source)
+        np.testing.assert_array_equal(together.disputed, alone.disputed)
+        assert together.unused.n_points == alone.unused.n_points
+
+
+def test_lockstep_variants_must_differ_only_in_order_and_rule():
+    frames, _, _ = swinging_ropes(1, 1.5)
+    clusters_source = np.zeros((10, 1), dtype=np.int64)
+    with pytest.raises(ParameterError, match="may differ only in order and assignment"):
+        track_from_prefix(frames, [TrackParams(), TrackParams(search_radius=0.05)], clusters_source, np.zeros((1, 3)))

@@ -39,6 +39,7 @@ from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 
 from nrusd.capture.model import UnlabeledFrames
+from nrusd.eval.traces import evaluate_traces
 from nrusd.eval.track_scenes import real_rope_capture, swinging_ropes
 from nrusd.repair.gaps import GapParams
 from nrusd.track import (
@@ -140,7 +141,8 @@ def bench_accuracy(duration: float, seeds: list[int], adaptive: bool) -> None:
     from nrusd.capture.rigs import make_scene
 
     variants = ADAPTIVE_VARIANTS if adaptive else ACCURACY_VARIANTS
-    print("scene           seed  dur  labeling            tracker acc  chain acc  rope recall  converged")
+    print("scene           seed  dur  labeling            tracker acc  chain acc  rope recall  swaps left  "
+          "stretched (truth not)  converged")
     for name in ("dangling-ropes", "jump-rope", "dropping-rope"):
         for seed in seeds:
             scene = make_scene(name, seed=seed, duration=duration)
@@ -155,7 +157,9 @@ def bench_accuracy(duration: float, seeds: list[int], adaptive: bool) -> None:
                                            rope_selection=selection)
                 tracker = result.report["labeling_tracker"]["accuracy"]
                 chain, recall = rope_scores(match_source(result.traces, scene.frames), scene.frames.labels, rope_markers)
+                scores = evaluate_traces(result.traces, scene.truth, result.structure)
                 print(f"{name:15s} {seed:4d} {duration:4.0f}  {label:18s}  {tracker:11.5f}  {chain:9.5f}  {recall:11.4f}  "
+                      f"{scores['swaps_left']:10d}  {scores['stretch']['stretched_where_truth_is_not']:21d}  "
                       f"{result.report['converged']}")
     files = sorted((REPO.parent / "shared" / "data" / "deform-rope").glob("DLO*/eval/*.npz"))
     for path in files:

@@ -35,7 +35,12 @@ examples:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from nrusd.cli.common import add_output_arg, add_parameter_args, add_params_file_arg, add_progress_arg
+    from nrusd.cli.common import (
+        add_output_arg,
+        add_parameter_args,
+        add_params_file_arg,
+        add_progress_arg,
+    )
     from nrusd.cli.repair import add_repair_args
     from nrusd.cli.track import add_rope_selection_args
     from nrusd.track import TrackParams
@@ -108,7 +113,7 @@ def run(args: argparse.Namespace) -> int:
     from nrusd.cli.common import progress_bar
     from nrusd.cli.track import read_input_markers, rope_selection_from_args
     from nrusd.errors import ParameterError, require
-    from nrusd.track.pipeline import n_label_passes, reconstruct_ropes
+    from nrusd.track.pipeline import reconstruct_ropes
     from nrusd.usd import LayerProvenance, check_output_path
 
     check_output_path(args.output)
@@ -117,8 +122,7 @@ def run(args: argparse.Namespace) -> int:
     selection = rope_selection_from_args(args)
     user_ropes = load_user_ropes(args.ropes)
     frames = read_input_markers(args.input)
-    n_passes = n_label_passes(params.track, with_actor=selection is not None)
-    with progress_bar(args, n_passes * frames.n_frames, "rope") as bar:
+    with progress_bar(args, frames.n_frames, "rope") as bar:
         reconstruction = reconstruct_ropes(frames, params, rope_selection=selection, user_ropes=user_ropes,
                                            reverse=args.reverse, progress=bar.update)
     report = reconstruction.report

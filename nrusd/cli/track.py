@@ -52,7 +52,12 @@ def rope_selection_from_args(args: argparse.Namespace):
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from nrusd.cli.common import add_output_arg, add_parameter_args, add_params_file_arg, add_progress_arg
+    from nrusd.cli.common import (
+        add_output_arg,
+        add_parameter_args,
+        add_params_file_arg,
+        add_progress_arg,
+    )
     from nrusd.track import TrackParams
 
     parser.add_argument("input", type=Path, help="raw markers layer (/Capture/Markers)")
@@ -77,15 +82,14 @@ def run(args: argparse.Namespace) -> int:
     from nrusd.cli.common import parameters_from_args, progress_bar
     from nrusd.rope.structure import PER_TRACE_ROPE, structure_to_per_trace
     from nrusd.track import TrackParams, track_rope_and_actor
-    from nrusd.track.pipeline import label_ropes, n_label_passes
+    from nrusd.track.pipeline import label_ropes
     from nrusd.usd import LayerProvenance, check_output_path, write_traces_layer
 
     check_output_path(args.output)
     params = parameters_from_args(TrackParams, args, section="track")
     selection = rope_selection_from_args(args)
     frames = read_input_markers(args.input)
-    n_passes = n_label_passes(params, with_actor=selection is not None)
-    with progress_bar(args, n_passes * frames.n_frames, "track") as bar:
+    with progress_bar(args, frames.n_frames, "track") as bar:
         if selection is None:
             result, structure = label_ropes(frames, params, reverse=args.reverse, progress=bar.update)
             traces, unused = result.traces, result.unused

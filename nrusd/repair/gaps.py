@@ -39,14 +39,19 @@ trace (and so at rope ends in time) are extrapolated by holding the offset to
 the neighbours (or, with no neighbour, the last position) and get
 ``Provenance.EXTRAPOLATED``. Markers at the ends of a rope use the next two
 markers inward as neighbours.
+
+For speed, runs of equal-length large gaps that cannot read each other's
+frames are estimated together, probes included, as arrays: the result is
+that of filling them one after the other.
 """
 from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
-from scipy.interpolate import CubicSpline
+from scipy.interpolate import make_interp_spline
 from threadpoolctl import threadpool_limits
 
 from nrusd.capture.model import LabeledTraces, Provenance
@@ -170,104 +175,282 @@ def midpoint_estimate(
     return m_j_mid + length[..., None] * unit  # eq. 3.8
 
 
+# cubic-spline influence decays by 2 - sqrt(3) ~ 0.27 per knot, so knots beyond this many on each side of a
+# gap move the spline inside it by less than 1e-11 of the data's range: they are left out of the fit
+SPLINE_KNOTS = 20
+
+
 def _unit(vectors: np.ndarray) -> np.ndarray:
     norm = np.linalg.norm(vectors, axis=-1, keepdims=True)
     return vectors / np.where(norm > 0, norm, 1.0)
 
 
-def _transport(vector: np.ndarray, directions: np.ndarray) -> np.ndarray:
-    """Carry ``vector (3,)`` along the unit ``directions (T, 3)`` by minimal rotations, frame to frame.
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.einsum("...i,...i->...", a, b)
 
-    Returns (T, 3): at step 0 the vector made perpendicular to ``directions[0]``;
-    at step t the previous one rotated by the smallest rotation taking
-    ``directions[t-1]`` to ``directions[t]`` (parallel transport: no twist about the axis).
+
+@lru_cache(maxsize=4096)
+def _spline_weights(known: tuple[int, ...], length: int) -> np.ndarray:
+    """(length, n) weights: the not-a-knot cubic spline through frames ``known``, at frames ``0..length-1``.
+
+    The spline is linear in the known values, so it is applied as a matrix to
+    any number of columns; a layout of known frames recurs from gap to gap,
+    hence the cache. Through at most four points that spline is the single
+    polynomial through them (scipy draws a line through 2 and a parabola
+    through 3; not-a-knot joins all pieces of a 4-point cubic into one), so
+    its weights are Lagrange's, without building a spline.
     """
-    steps = directions.shape[0]
-    out = np.empty((steps, 3))
-    v = vector - directions[0] * (vector @ directions[0])
+    x = np.asarray(known, dtype=np.float64)
+    t = np.arange(length, dtype=np.float64)
+    if len(x) <= 4:
+        span = x[:, None] - x[None, :]  # (n, n): x_j - x_i
+        np.fill_diagonal(span, 1.0)
+        factors = (t[:, None, None] - x[None, None, :]) / span[None]  # (length, j, i): (t - x_i) / (x_j - x_i)
+        factors[:, np.arange(len(x)), np.arange(len(x))] = 1.0
+        weights = factors.prod(axis=-1)
+    else:
+        weights = make_interp_spline(x, np.eye(len(x)), k=3)(t)  # not-a-knot by default, as CubicSpline
+    weights.flags.writeable = False
+    return weights
+
+
+def _interpolate(weights: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """(G, T, C): ``weights (T, n)`` applied to the known values ``(G, n, C)`` of G members, as one matrix product."""
+    n_members, n_known, n_channels = values.shape
+    flat = weights @ values.transpose(1, 0, 2).reshape(n_known, n_members * n_channels)
+    return flat.reshape(len(weights), n_members, n_channels).transpose(1, 0, 2)
+
+
+@lru_cache(maxsize=1024)
+def _midpoint_plan(n_steps: int, small_gap: int) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
+    """The recursion of eq. 3.5-3.8 over frames ``0..n_steps`` (0 = frame k, n_steps = frame k+n), level by level.
+
+    Returns the levels, each a (3, nodes) int array of ``(lo, c, hi)`` rows
+    whose midpoints ``c`` depend only on earlier levels, and a (3, frames)
+    int array ``(frame, lo, hi)`` of the frames interpolated linearly between
+    the ends of the sub-gaps shorter than ``small_gap``.
+    """
+    levels, leaves, spans = [], [], [(0, n_steps)]
+    while spans:
+        nodes, deeper = [], []
+        for lo, hi in spans:
+            if hi - lo - 1 < small_gap:
+                leaves.extend((frame, lo, hi) for frame in range(lo + 1, hi))
+            else:
+                c = (lo + hi) // 2
+                nodes.append((lo, c, hi))
+                deeper += [(lo, c), (c, hi)]
+        if nodes:
+            levels.append(np.array(nodes).T)
+        spans = deeper
+    plan = [*levels, np.array(leaves, dtype=np.int64).reshape(-1, 3).T]
+    for part in plan:
+        part.flags.writeable = False  # cached: shared by every call
+    return tuple(plan[:-1]), plan[-1]
+
+
+def _transport(vectors: np.ndarray, directions: np.ndarray) -> np.ndarray:
+    """Carry ``vectors (..., 3)`` along the unit ``directions (..., T, 3)`` by minimal rotations, frame to frame.
+
+    Returns (..., T, 3): at step 0 each vector made perpendicular to
+    ``directions[..., 0, :]``; at step t the previous one rotated by the
+    smallest rotation taking ``directions[t-1]`` to ``directions[t]``
+    (parallel transport: no twist about the axis).
+    """
+    steps = directions.shape[-2]
+    out = np.empty(directions.shape)
+    v = vectors - directions[..., 0, :] * _dot(vectors, directions[..., 0, :])[..., None]
     # per-step minimal rotations R = c I + [w]x + w w^T / (1 + c), vectorised; the chaining is sequential
-    c = np.einsum("ij,ij->i", directions[:-1], directions[1:])
-    w = np.cross(directions[:-1], directions[1:])
-    skew = np.zeros((steps - 1, 3, 3))
-    skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
-    skew -= skew.transpose(0, 2, 1)
+    c = _dot(directions[..., :-1, :], directions[..., 1:, :])
+    w = np.cross(directions[..., :-1, :], directions[..., 1:, :])
+    skew = np.zeros(w.shape + (3,))
+    skew[..., 0, 1], skew[..., 0, 2], skew[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
+    skew -= np.swapaxes(skew, -1, -2)
     safe = np.maximum(1.0 + c, 1e-3)  # an about-turn between two frames has no unique minimal rotation
-    rotations = c[:, None, None] * np.eye(3) + skew + w[:, :, None] * w[:, None, :] / safe[:, None, None]
-    out[0] = v
+    rotations = c[..., None, None] * np.eye(3) + skew + w[..., :, None] * w[..., None, :] / safe[..., None, None]
+    out[..., 0, :] = v
     for t in range(1, steps):
-        v = rotations[t - 1] @ v
-        out[t] = v
+        v = np.matmul(rotations[..., t - 1, :, :], v[..., None])[..., 0]
+        out[..., t, :] = v
     return out
 
 
 def _circle_points(a: np.ndarray, b: np.ndarray, dist_a: np.ndarray, dist_b: np.ndarray, toward: np.ndarray) -> np.ndarray:
     """Points at distances ``dist_a`` from ``a`` and ``dist_b`` from ``b`` (eq. 3.5 distances), on the side of ``toward``.
 
-    ``a, b, toward`` are (T, 3), distances (T,). Where the two spheres do
+    ``a, b, toward`` are (..., 3), distances (...). Where the two spheres do
     not meet, the nearest point on the axis (or its extension) is used.
     """
     axis = b - a
     span = np.linalg.norm(axis, axis=-1)
-    d = axis / np.where(span > 0, span, 1.0)[:, None]
+    d = axis / np.where(span > 0, span, 1.0)[..., None]
     along = (span**2 + dist_a**2 - dist_b**2) / np.where(span > 0, 2 * span, 1.0)
     along = np.clip(along, -dist_a, dist_a)
     radius = np.sqrt(np.maximum(dist_a**2 - along**2, 0.0))
-    perpendicular = toward - d * np.einsum("ij,ij->i", toward, d)[:, None]
-    return a + d * along[:, None] + _unit(perpendicular) * radius[:, None]
+    perpendicular = toward - d * _dot(toward, d)[..., None]
+    return a + d * along[..., None] + _unit(perpendicular) * radius[..., None]
+
+
+def _triangle_plane(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """In-plane axes (..., 2, 3), unit normal (..., 3) and in-plane coordinates (..., 3, 2) of centred triangles (..., 3, 3)."""
+    first = _unit(points[..., 1, :] - points[..., 0, :])
+    normal = np.cross(first, points[..., 2, :] - points[..., 0, :])
+    straight = np.linalg.norm(normal, axis=-1) <= 1e-15
+    if straight.any():  # a straight triangle spans no plane: any normal of its line will do (Kabsch is not unique then either)
+        normal[straight] = np.cross(first[straight], np.eye(3)[np.argmin(np.abs(first[straight]), axis=-1)])
+    normal = _unit(normal)
+    axes = np.stack([first, np.cross(normal, first)], axis=-2)
+    return axes, normal, points @ np.swapaxes(axes, -1, -2)
+
+
+def _rotate_by_triangles(reference: np.ndarray, current: np.ndarray, vectors: np.ndarray) -> np.ndarray:
+    """``R v``: ``vectors (..., 3)`` turned by the proper rotations ``R`` minimising ``sum_p |R reference_p - current_p|^2``.
+
+    ``reference, current`` are centred triangles (..., 3 points, 3): Kabsch's
+    fit of three markers. For three points the cross-covariance has rank 2
+    and the SVD solution ``U diag(1, 1, det) V^T`` has a closed form: the best
+    orthogonal map between the two triangle planes (the polar factor of a
+    2 x 2 matrix) plus the normal-to-normal term whose sign makes the
+    determinant +1. Same result as the SVD, at a fraction of the cost of
+    thousands of 3 x 3 decompositions.
+    """
+    ref_axes, ref_normal, ref_coords = _triangle_plane(reference)
+    cur_axes, cur_normal, cur_coords = _triangle_plane(current)
+    m = np.swapaxes(cur_coords, -1, -2) @ ref_coords  # (..., 2, 2) in-plane cross-covariance
+    sign = np.where(m[..., 0, 0] * m[..., 1, 1] - m[..., 0, 1] * m[..., 1, 0] < 0, -1.0, 1.0)
+    # polar factor of m: a rotation [[c, -d], [d, c]] when det m >= 0, else a reflection [[c, d], [d, -c]]
+    c = m[..., 0, 0] + sign * m[..., 1, 1]
+    d = m[..., 1, 0] - sign * m[..., 0, 1]
+    r = np.hypot(c, d)
+    c, d = np.where(r > 0, c / np.where(r > 0, r, 1.0), 1.0), d / np.where(r > 0, r, 1.0)
+    u = (ref_axes @ vectors[..., None])[..., 0]  # (..., 2) the vectors in the reference plane
+    along = c * u[..., 0] - sign * d * u[..., 1]
+    across = d * u[..., 0] + sign * c * u[..., 1]
+    return (along[..., None] * cur_axes[..., 0, :] + across[..., None] * cur_axes[..., 1, :]
+            + (sign * _dot(ref_normal, vectors))[..., None] * cur_normal)
 
 
 class _GapFiller:
-    """Fills one trace set's gaps in place, gap by gap (working arrays, not a public API)."""
+    """Fills one trace set's gaps in place (working arrays, not a public API).
+
+    Large gaps are estimated in batches: a gap and its probe gaps (all of
+    one length) are "members" of a batch, given as ``columns (B,)`` and
+    ``starts (B,)`` int arrays plus the common ``length``; every estimate of
+    a batch is one (B, length, 3) array, NaN for members it cannot fill.
+    A member's own frames count as missing in every estimate of it, the
+    probes' truth stays in place.
+    """
 
     def __init__(self, traces: LabeledTraces, structure: RopeStructure, params: GapParams) -> None:
         self.positions = traces.positions.copy()
         self.provenance = traces.provenance.copy()
         self.params = params
         self.n_frames = traces.n_frames
-        rope_of = structure.rope_of_trace(traces.n_markers)
-        self.rope_of = rope_of
+        self.rope_of = structure.rope_of_trace(traces.n_markers)
         self.order = np.full(traces.n_markers, -1, dtype=np.int64)
         for rope in structure.ropes:
             self.order[rope] = np.arange(len(rope))
         self.ropes = structure.ropes
         self.present = self.provenance != Provenance.MISSING
+        # each rope's samples again, contiguous, so the long windows of the rope's joint motion are cheap to cut out
+        self.rope_positions = [self.positions[:, rope] for rope in structure.ropes]
+        # n_missing[m, f]: missing samples of trace m before frame f, so any run of frames is checked in O(1)
+        self.n_missing = np.zeros((traces.n_markers, self.n_frames + 1), dtype=np.int64)
+        self.n_missing[:, 1:] = np.cumsum(~self.present.T, axis=1)
         self.pairs, self.rest = structure.segments()
         self.incident = segments_of_traces(structure, traces.n_markers)
+        # each trace's rope mates, nearest along the rope first; ties go to the marker further inside the rope,
+        # so an interior marker gets one neighbour on each side; -1 pads (and fills the rows of traces on no rope)
+        width = max([3] + [len(rope) - 1 for rope in structure.ropes])  # at least the three donors of the rigid estimate
+        self.mates = np.full((traces.n_markers, width), -1, dtype=np.int64)
+        for rope in structure.ropes:
+            for position, column in enumerate(rope):
+                offsets = np.arange(len(rope)) - position
+                nearest = [k for k in np.argsort(np.abs(offsets) * 2 + (offsets > 0), kind="stable") if offsets[k] != 0]
+                self.mates[column, : len(nearest)] = rope[nearest]
 
     def write(self, rows: slice, column: int, values: np.ndarray, code: Provenance | np.ndarray) -> None:
         """Set samples, their provenance and the present mask together."""
         self.positions[rows, column] = values
         self.provenance[rows, column] = code
         self.present[rows, column] = self.provenance[rows, column] != Provenance.MISSING
+        start = rows.start  # the counts before the written frames stand
+        self.n_missing[column, start + 1 :] = self.n_missing[column, start] + np.cumsum(~self.present[start:, column])
+        self.copy_to_rope(rows, column)
+
+    def copy_to_rope(self, rows: slice, column: int) -> None:
+        """Bring the rope's copy of ``column`` up to date over ``rows``."""
+        if self.rope_of[column] >= 0:
+            self.rope_positions[self.rope_of[column]][rows, self.order[column]] = self.positions[rows, column]
+
+    def is_present(self, columns: np.ndarray, first: np.ndarray, last: np.ndarray) -> np.ndarray:
+        """Whether each trace of ``columns`` has every sample over frames ``first..last`` (broadcast int arrays)."""
+        return self.n_missing[columns, last + 1] == self.n_missing[columns, first]
+
+    def neighbour_table(self, columns: np.ndarray, first: np.ndarray, last: np.ndarray) -> np.ndarray:
+        """(B, K) int: per member, its rope mates present over frames ``first..last`` (clipped), nearest first, -1 padded."""
+        first = np.clip(first, 0, self.n_frames - 1)[:, None]
+        last = np.clip(last, 0, self.n_frames - 1)[:, None]
+        mates = self.mates[columns]
+        usable = (mates >= 0) & self.is_present(np.maximum(mates, 0), first, last)
+        table = np.full(mates.shape, -1, dtype=np.int64)
+        members, slots = np.nonzero(usable)
+        table[members, (np.cumsum(usable, axis=1) - 1)[members, slots]] = mates[members, slots]  # usable ones first
+        return table
 
     def neighbours(self, column: int, first: int, last: int) -> list[int]:
-        """Markers on ``column``'s rope present over frames ``first..last``, nearest along the rope first.
+        """Markers on ``column``'s rope present over frames ``first..last``, nearest along the rope first."""
+        table = self.neighbour_table(np.array([column]), np.array([first]), np.array([last]))[0]
+        return [int(n) for n in table if n >= 0]
 
-        Ties in rope distance go to the marker further inside the rope, so an
-        interior marker gets one neighbour on each side.
+    def is_constrained(self, gap: Gap) -> bool:
+        """Whether ``gap`` is an interior rope gap for the probe-weighted estimates (3.6)."""
+        return (self.params.method == "constrained" and gap.start > 0 and gap.stop < self.n_frames
+                and gap.length >= self.params.small_gap and self.rope_of[gap.column] >= 0)
+
+    def read_span(self, length: int) -> int:
+        """Frames either side of a large gap of ``length`` that its estimates and probes may read."""
+        # own-trace probes end up to 3 lengths + 2 away; around each probe the widest read is pca's window,
+        # the held splines' reach or the probe's context
+        context = self.params.context
+        return 3 * length + 2 + max(3 * length, 100, 2 * length + 2 * context, context + 1) + 1
+
+    def fill_all(self, gaps: list[Gap]) -> None:
+        """Fill ``gaps`` in their order; runs of equal-length large gaps that cannot see each other are filled as one batch.
+
+        Gaps of one length are neighbours in the seed's order; one on another
+        rope, or farther along the same rope than the frames it reads, fills
+        the same whether the gap before it in the order is filled yet or
+        not, so batching them changes nothing but the speed.
         """
-        rope_index = self.rope_of[column]
-        if rope_index < 0:
-            return []
-        rope = self.ropes[rope_index]
-        position = self.order[column]
-        lo, hi = max(first, 0), min(last, self.n_frames - 1)
-        usable = self.present[lo : hi + 1][:, rope].all(axis=0)
-        offsets = np.arange(len(rope)) - position
-        candidates = [k for k in np.argsort(np.abs(offsets) * 2 + (offsets > 0), kind="stable") if usable[k] and offsets[k] != 0]
-        return [int(rope[k]) for k in candidates]
+        batch: list[Gap] = []
+        for gap in gaps:
+            if self.is_constrained(gap):
+                span = self.read_span(gap.length)
+                if batch and (batch[0].length != gap.length or any(
+                        self.rope_of[other.column] == self.rope_of[gap.column]
+                        and other.start < gap.stop + span and gap.start - span < other.stop for other in batch)):
+                    self.fill_constrained(batch)
+                    batch = []
+                batch.append(gap)
+                continue
+            if batch:
+                self.fill_constrained(batch)
+                batch = []
+            self.fill(gap)
+        if batch:
+            self.fill_constrained(batch)
 
     def fill(self, gap: Gap) -> None:
+        """Fill one gap that is not :meth:`is_constrained`: linear, midpoint (eq. 3.5-3.8) or extrapolated."""
         has_before, has_after = gap.start > 0, gap.stop < self.n_frames
         if not (has_before or has_after):
             return  # a trace with no sample at all: nothing to start from
         if has_before and has_after:
             if gap.length < self.params.small_gap or self.rope_of[gap.column] < 0:
                 self.fill_linear(gap, Provenance.LINEAR)
-            elif self.params.method == "midpoint":
-                self.fill_midpoint(gap)
             else:
-                self.fill_constrained(gap)
+                self.fill_midpoint(gap)
         elif self.params.extrapolate and self.rope_of[gap.column] >= 0:
             # off the ropes (an actor's markers) there is nothing to hold an end to: leave it missing
             self.fill_extrapolated(gap)
@@ -294,6 +477,7 @@ class _GapFiller:
                         self.positions[rows, other][too_long] + offset[too_long] * (limit / length[too_long])[:, None])
             if not changed:
                 break
+        self.copy_to_rope(rows, gap.column)
 
     def fill_linear(self, gap: Gap, code: Provenance) -> None:
         k, e = gap.start - 1, gap.stop
@@ -303,54 +487,53 @@ class _GapFiller:
 
     def fill_midpoint(self, gap: Gap) -> None:
         """Eq. 3.5-3.8, recursively halving the gap until sub-gaps are shorter than small_gap."""
-        values = self.midpoint_values(gap)
-        if values is None:
+        values = self.midpoint_estimates(np.array([gap.column]), np.array([gap.start]), gap.length)[0]
+        if np.isnan(values).any():  # no neighbour present over the gap
             self.fill_linear(gap, Provenance.LINEAR)
             return
         self.write(slice(gap.start, gap.stop), gap.column, values, Provenance.MIDPOINT)
 
-    def midpoint_values(self, gap: Gap) -> np.ndarray | None:
-        """(L, 3) by recursive midpoint displacement (eq. 3.5-3.8), or None with no neighbour present."""
-        k, e = gap.start - 1, gap.stop
-        neighbours = self.neighbours(gap.column, k, e)
-        if not neighbours:
-            return None
-        j = neighbours[0]
+    def midpoint_estimates(self, columns: np.ndarray, starts: np.ndarray, length: int) -> np.ndarray:
+        """(B, L, 3) by recursive midpoint displacement (eq. 3.5-3.8); NaN for members with no neighbour present."""
+        k, e = starts - 1, starts + length
+        table = self.neighbour_table(columns, k, e)
+        j = np.maximum(table[:, 0], 0)
         # eq. 3.7's "two other nearby markers": across m_i (from m_j to the
         # marker on m_i's other side), else along the rope continuing past m_j
-        others = [n for n in neighbours[1:] if (self.order[n] - self.order[gap.column]) * (self.order[j] - self.order[gap.column]) < 0]
-        j1, j2 = (others[0], j) if others else (j, neighbours[1]) if len(neighbours) > 1 else (None, None)
+        own = self.order[columns][:, None]
+        across = (table[:, 1:] >= 0) & ((self.order[table[:, 1:]] - own) * (self.order[j][:, None] - own) < 0)
+        first_across = table[np.arange(len(columns)), 1 + np.argmax(across, axis=1)]
+        has_across = across.any(axis=1)
+        second = table[:, 1]
+        j1, j2 = np.where(has_across, first_across, j), np.where(has_across, j, second)
+        has_direction = has_across | (second >= 0)
         p, params = self.positions, self.params
-        values = p[k : e + 1, gap.column].copy()  # index 0 is frame k
+        values = np.empty((len(columns), length + 2, 3))  # index 0 is frame k
+        values[:, 0], values[:, -1] = p[k, columns], p[e, columns]
+        levels, leaves = _midpoint_plan(length + 1, params.small_gap)
+        at = k[:, None]
+        for lo, c, hi in levels:
+            direction = p[at + c, np.maximum(j1, 0)[:, None]] - p[at + c, np.maximum(j2, 0)[:, None]]
+            direction[~has_direction] = np.nan  # no second nearby marker: the beta term drops out
+            values[:, c] = midpoint_estimate(values[:, lo], values[:, hi], p[at + lo, j[:, None]], p[at + hi, j[:, None]],
+                                             p[at + c, j[:, None]], direction, params.alpha, params.beta)
+        frame, lo, hi = leaves
+        values[:, frame] = values[:, lo] + ((frame - lo) / (hi - lo))[:, None] * (values[:, hi] - values[:, lo])
+        values[table[:, 0] < 0] = np.nan
+        return values[:, 1:-1]
 
-        def recurse(lo: int, hi: int) -> None:
-            if hi - lo - 1 < params.small_gap:
-                weights = (np.arange(lo + 1, hi) - lo)[:, None] / (hi - lo)
-                values[lo + 1 : hi] = values[lo] + weights * (values[hi] - values[lo])
-                return
-            c = (lo + hi) // 2
-            direction = None if j1 is None else p[k + c, j1] - p[k + c, j2]
-            values[c] = midpoint_estimate(values[lo], values[hi], p[k + lo, j], p[k + hi, j], p[k + c, j],
-                                          direction, params.alpha, params.beta)
-            recurse(lo, c)
-            recurse(c, hi)
-
-        recurse(0, e - k)
-        return values[1:-1]
-
-    def estimates(self, gap: Gap) -> dict[str, np.ndarray]:
-        """Every estimate of a large gap that the present data allow, (L, 3) each, by name."""
-        found = {
-            "neighbour": self.neighbour_estimate(gap),
-            "midpoint": self.midpoint_values(gap),
-            "pca": self.pca_estimate(gap),
-            "rigid": self.rigid_estimate(gap),
-            **self.spline_estimates(gap),
+    def estimates(self, columns: np.ndarray, starts: np.ndarray, length: int) -> dict[str, np.ndarray]:
+        """Every estimate of large gaps ``(columns, starts)`` of one ``length``: (B, L, 3) each by name, NaN where not possible."""
+        return {
+            "neighbour": self.neighbour_estimates(columns, starts, length),
+            "midpoint": self.midpoint_estimates(columns, starts, length),
+            "pca": self.pca_estimates(columns, starts, length),
+            "rigid": self.rigid_estimates(columns, starts, length),
+            **self.spline_estimates(columns, starts, length),
         }
-        return {name: value for name, value in found.items() if value is not None}
 
-    def fill_constrained(self, gap: Gap) -> None:
-        """Blend the estimates of a large gap by their errors on probe gaps (3.6).
+    def fill_constrained(self, gaps: list[Gap]) -> None:
+        """Blend the estimates of large gaps of one length by their errors on probe gaps (3.6).
 
         3.6 asks for velocity continuity and notes that the error depends on
         the phase of the motion; no single estimate wins everywhere (the
@@ -361,142 +544,163 @@ class _GapFiller:
         after the gap in this trace, every estimate fills those probe gaps,
         and the estimates are blended by the inverse 4th power of their mean
         probe error -- nearly a choice of the best, softened where they tie.
+        ``gaps`` must not read each other's frames (:meth:`fill_all`); all
+        their estimates, probes included, are made in one batch.
         """
+        length = gaps[0].length
         if self.params.n_probes == 0:  # the fast path: the per-frame constrained estimate alone
-            estimate = self.neighbour_estimate(gap)
-            if estimate is None:
-                self.fill_midpoint(gap)
-            else:
-                self.write(slice(gap.start, gap.stop), gap.column, estimate, Provenance.MIDPOINT)
+            estimates = self.neighbour_estimates(np.array([g.column for g in gaps]), np.array([g.start for g in gaps]), length)
+            for gap, estimate in zip(gaps, estimates):
+                if np.isnan(estimate).any():
+                    self.fill_midpoint(gap)
+                else:
+                    self.write(slice(gap.start, gap.stop), gap.column, estimate, Provenance.MIDPOINT)
+                self.limit_stretch(gap)
             return
-        found = self.estimates(gap)
-        errors = self.probe_errors(gap, tuple(found))
-        if errors is None:
-            choice = next(name for name in ("neighbour", "midpoint", "spline") if name in found)
-            blended = found[choice]
-        else:
-            best = max(min(errors.values()), 1e-12)
-            weights = {name: (best / max(errors[name], 1e-12)) ** 4 for name in found}
-            total = sum(weights.values())
-            blended = sum(weights[name] / total * found[name] for name in found)
-        self.write(slice(gap.start, gap.stop), gap.column, blended, Provenance.MIDPOINT)
+        members = [[gap, *probes] for gap, probes in zip(gaps, self.probe_gaps(gaps))]
+        columns = np.array([m.column for group in members for m in group])
+        starts = np.array([m.start for group in members for m in group])
+        found = self.estimates(columns, starts, length)
+        truth = self.positions[starts[:, None] + np.arange(length), columns[:, None]]  # NaN for the gaps themselves
+        names = list(found)
+        errors = np.stack([np.linalg.norm(found[name] - truth, axis=-1).mean(axis=1) for name in names])  # (E, B)
+        usable = np.stack([~np.isnan(found[name]).any(axis=(1, 2)) for name in names])  # (E, B)
+        first = 0
+        for gap, group in zip(gaps, members):
+            have = np.nonzero(usable[:, first])[0]  # the estimates of this gap
+            probes = np.arange(first + 1, first + len(group))
+            probes = probes[usable[have][:, probes].all(axis=0)]  # a probe counts when all of them could fill it
+            if len(probes) == 0:
+                choice = next(name for name in ("neighbour", "midpoint", "spline") if names.index(name) in have)
+                blended = found[choice][first]
+            else:
+                mean_errors = np.maximum(errors[have][:, probes].mean(axis=1), 1e-12)
+                weights = (max(mean_errors.min(), 1e-12) / mean_errors) ** 4
+                blended = sum(weight / weights.sum() * found[names[e]][first] for e, weight in zip(have, weights))
+            self.write(slice(gap.start, gap.stop), gap.column, blended, Provenance.MIDPOINT)
+            self.limit_stretch(gap)
+            first += len(group)
 
-    def probe_gaps(self, gap: Gap) -> list[Gap]:
-        """Same-length gaps with known truth: same frames in the nearest neighbours, nearby frames in this trace."""
-        length, column, pad = gap.length, gap.column, self.params.context
-        lo, hi = gap.start - 1 - pad, gap.stop + pad
-        n_each = (self.params.n_probes + 1) // 2
-        probes = [Gap(n, gap.start, gap.stop) for n in self.neighbours(column, max(lo, 0), min(hi, self.n_frames - 1))[:n_each]
-                  if lo >= 0 and hi < self.n_frames]
+    def probe_gaps(self, gaps: list[Gap]) -> list[list[Gap]]:
+        """Per gap, same-length gaps with known truth: same frames in the nearest neighbours, nearby frames in this trace."""
+        pad, n_each = self.params.context, (self.params.n_probes + 1) // 2
+        columns, starts = np.array([g.column for g in gaps]), np.array([g.start for g in gaps])
+        length = gaps[0].length
+        lo, hi = starts - 1 - pad, starts + length + pad
+        inside = (lo >= 0) & (hi < self.n_frames)
+        neighbours = np.where(inside[:, None], self.neighbour_table(columns, lo, hi)[:, :n_each], -1)
         # own-trace probes sit a gap length away, so the gap itself does not bend their splines
-        starts = (gap.start - 1 - 2 * length, gap.stop + 1 + length, gap.start - 2 - 3 * length, gap.stop + 2 + 2 * length)
-        for start in starts:
-            probe = Gap(column, start, start + length)
-            if len(probes) < self.params.n_probes and probe.start - 1 - pad >= 0 and probe.stop + pad < self.n_frames \
-                    and self.present[probe.start - 1 - pad : probe.stop + pad + 1, column].all():
-                probes.append(probe)
+        own = starts[:, None] + np.array([-1 - 2 * length, 1 + 2 * length, -2 - 3 * length, 2 + 3 * length])
+        first, last = own - 1 - pad, own + length + pad
+        fits = (first >= 0) & (last < self.n_frames)
+        fits &= self.is_present(columns[:, None], np.clip(first, 0, self.n_frames), np.clip(last, 0, self.n_frames - 1))
+        probes = []
+        for gap, mates, starts_own, fit in zip(gaps, neighbours, own, fits):
+            found = [Gap(int(n), gap.start, gap.stop) for n in mates if n >= 0]
+            found += [Gap(gap.column, int(start), int(start) + length) for start in starts_own[fit]]
+            probes.append(found[: self.params.n_probes])
         return probes
 
-    def probe_errors(self, gap: Gap, names: tuple[str, ...]) -> dict[str, float] | None:
-        """Mean over the probe gaps of each named estimate's mean error (m), or None if no probe fits."""
-        errors: dict[str, list[float]] = {name: [] for name in names}
-        for probe in self.probe_gaps(gap):
-            rows = slice(probe.start, probe.stop)
-            truth = self.positions[rows, probe.column].copy()
-            codes = self.provenance[rows, probe.column].copy()
-            self.write(rows, probe.column, np.nan, Provenance.MISSING)
-            try:
-                found = self.estimates(probe)
-            finally:
-                self.write(rows, probe.column, truth, codes)
-            if all(name in found for name in names):
-                for name in names:
-                    errors[name].append(float(np.linalg.norm(found[name] - truth, axis=-1).mean()))
-        if not errors[names[0]]:
-            return None
-        return {name: float(np.mean(values)) for name, values in errors.items()}
-
-    def rigid_estimate(self, gap: Gap) -> np.ndarray | None:
-        """(L, 3): the three nearest rope markers as a local rigid body (Kabsch fit), from both gap ends, blended.
+    def rigid_estimates(self, columns: np.ndarray, starts: np.ndarray, length: int) -> np.ndarray:
+        """(B, L, 3): the three nearest rope markers as a local rigid body (Kabsch fit), from both gap ends, blended.
 
         The marker's offset from the donors' centroid at each gap end is turned
         with the donors' best-fit rotation into every gap frame (the
         rigid-body fill of Vicon/Qualisys, here one candidate among the others).
+        NaN for members with fewer than three donors present.
         """
-        k, e = gap.start - 1, gap.stop
-        donors = self.neighbours(gap.column, k, e)[:3]
-        if len(donors) < 3:
-            return None
+        k, e = starts - 1, starts + length
+        donors = self.neighbour_table(columns, k, e)[:, :3]
         p = self.positions
-        inside = slice(gap.start, gap.stop)
-        cloud = p[inside][:, donors]  # (L, 3, 3)
-        centre = cloud.mean(axis=1)
-        weight = ((np.arange(gap.start, gap.stop) - k) / (e - k))[:, None]
-        estimate = np.zeros((gap.length, 3))
-        for end, share in ((k, 1 - weight), (e, weight)):
-            reference = p[end, donors]
-            ref_centre = reference.mean(axis=0)
-            # Kabsch: rotation taking the reference donors onto each frame's donors
-            cross = np.einsum("tki,kj->tij", cloud - centre[:, None], reference - ref_centre)
-            u, _, vt = np.linalg.svd(cross)
-            flip = np.sign(np.linalg.det(u @ vt))
-            u[:, :, -1] *= flip[:, None]
-            rotation = u @ vt
-            estimate += share * (centre + np.einsum("tij,j->ti", rotation, p[end, gap.column] - ref_centre))
+        rows = starts[:, None] + np.arange(length)
+        cloud = p[rows[:, :, None], np.maximum(donors, 0)[:, None, :]]  # (B, L, 3, 3)
+        centre = cloud.mean(axis=2)
+        weight = (np.arange(1, length + 1) / (length + 1))[:, None]
+        ends = np.stack([k, e])  # (2, B): both gap ends at once
+        reference = p[ends[:, :, None], np.maximum(donors, 0)]  # (2, B, 3, 3)
+        ref_centre = reference.mean(axis=2)
+        turned = _rotate_by_triangles((reference - ref_centre[:, :, None])[:, :, None], cloud - centre[:, :, None],
+                                      (p[ends, columns] - ref_centre)[:, :, None])  # (2, B, L, 3)
+        estimate = (1 - weight) * (centre + turned[0])
+        estimate += weight * (centre + turned[1])
+        estimate[(donors < 0).any(axis=1)] = np.nan
         return estimate
 
-    def pca_estimate(self, gap: Gap) -> np.ndarray | None:
-        """(L, 3) from the joint motion of the rope's markers (:func:`pca_fill`), or None."""
-        rope_index = self.rope_of[gap.column]
-        if rope_index < 0:
-            return None
-        rope = self.ropes[rope_index]
-        donors = [int(c) for c in rope if c != gap.column and self.present[gap.start : gap.stop, c].all()]
-        if len(donors) < 2:
-            return None
+    def pca_estimates(self, columns: np.ndarray, starts: np.ndarray, length: int) -> np.ndarray:
+        """(B, L, 3) from the joint motion of the rope's markers present over each gap (:func:`pca_fill`), NaN where not possible."""
+        estimate = np.full((len(columns), length, 3), np.nan)
         # the rope's recent joint motion, not the whole session's: patterns change over a capture
-        reach = max(3 * gap.length, 100)
-        lo, hi = max(gap.start - reach, 0), min(gap.stop + reach, self.n_frames)
-        estimate = pca_fill(self.positions[lo:hi, donors + [gap.column]], len(donors), gap.start - lo, gap.stop - lo)
-        return None if np.isnan(estimate).any() else estimate
+        reach = max(3 * length, 100)
+        window = np.arange(-reach, length + reach)
+        for rope_index in np.unique(self.rope_of[columns]):
+            rope = self.ropes[rope_index]
+            members = np.nonzero(self.rope_of[columns] == rope_index)[0]
+            target = self.order[columns[members]]
+            included = self.is_present(rope[None, :], starts[members, None], starts[members, None] + length - 1)
+            included[np.arange(len(members)), target] = True
+            enough = included.sum(axis=1) >= 3  # the target and at least two donors
+            if not enough.any():
+                continue
+            members, target, included = members[enough], target[enough], included[enough]
+            # members at the same frames of one rope (a gap and its neighbour probes) share one window
+            window_starts, window_of = np.unique(starts[members], return_inverse=True)
+            rows = window_starts[:, None] + window
+            windows = self.rope_positions[rope_index][np.clip(rows, 0, self.n_frames - 1)]  # (n, W, R, 3)
+            windows[(rows < 0) | (rows >= self.n_frames)] = np.nan
+            estimate[members] = _pca_fill_batch(windows, window_of.ravel(), target, included, reach, reach + length)
+        return estimate
 
-    def held_splines(self, gap: Gap, columns: list[int]) -> list[np.ndarray]:
-        """(L, 3) per column: a cubic spline through its present samples near ``gap``, skipping the gap's frames.
+    def held_splines(self, columns: np.ndarray, starts: np.ndarray, length: int) -> np.ndarray:
+        """(B, L, 3): per member, a cubic spline through its column's present samples near the gap, skipping the gap's frames.
 
-        Columns known at the same frames share one spline fit (the usual case).
+        The samples within ``2 L + 2 context`` frames of the gap count, at most
+        :data:`SPLINE_KNOTS` on each side; members whose known frames lie
+        alike share the spline weights.
         """
-        reach = 2 * gap.length + 2 * self.params.context
-        lo, hi = max(gap.start - reach, 0), min(gap.stop + reach, self.n_frames)
-        inside = np.arange(gap.start, gap.stop)
-        known = self.present[lo:hi, columns].copy()
-        known[gap.start - lo : gap.stop - lo] = False
-        if (known == known[:, :1]).all():
-            frames = lo + np.nonzero(known[:, 0])[0]
-            values = CubicSpline(frames, self.positions[frames][:, columns].reshape(len(frames), -1), axis=0)(inside)
-            return list(values.reshape(len(inside), len(columns), 3).transpose(1, 0, 2))
-        splines = []
-        for index, column in enumerate(columns):
-            frames = lo + np.nonzero(known[:, index])[0]
-            splines.append(CubicSpline(frames, self.positions[frames, column], axis=0)(inside))
+        reach = 2 * length + 2 * self.params.context
+        offsets = np.arange(-reach, length + reach)
+        rows = starts[:, None] + offsets
+        inside = (rows >= 0) & (rows < self.n_frames)
+        known = inside & self.present[np.clip(rows, 0, self.n_frames - 1), columns[:, None]]
+        known[:, reach : reach + length] = False
+        before = np.cumsum(known[:, reach - 1 :: -1], axis=1)[:, ::-1] <= SPLINE_KNOTS
+        after = np.cumsum(known[:, reach + length :], axis=1) <= SPLINE_KNOTS
+        known[:, :reach] &= before
+        known[:, reach + length :] &= after
+        packed = np.ascontiguousarray(np.packbits(known, axis=1))
+        _, first, which = np.unique(packed.view(f"V{packed.shape[1]}").ravel(), return_index=True, return_inverse=True)
+        splines = np.empty((len(columns), length, 3))
+        for index, member in enumerate(first):
+            members = np.nonzero(which.ravel() == index)[0]
+            frames = offsets[known[member]]
+            values = self.positions[starts[members, None] + frames, columns[members, None]]  # (G, n, 3)
+            splines[members] = _interpolate(_spline_weights(tuple(frames.tolist()), length), values)
         return splines
 
-    def spline_estimates(self, gap: Gap) -> dict[str, np.ndarray]:
-        """The marker's own cubic spline, and the same corrected by its neighbours.
+    def spline_estimates(self, columns: np.ndarray, starts: np.ndarray, length: int) -> dict[str, np.ndarray]:
+        """The marker's own cubic spline, and the same corrected by its neighbours; (B, L, 3) each.
 
         A spline held across the same frames of each neighbour misses that
         neighbour's true path by a residual; neighbours on a rope move
-        together, so the mean of those residuals is added to the marker's spline.
+        together, so the mean of those residuals is added to the marker's
+        spline (NaN for members with no neighbour present near the gap).
         """
-        reach = 2 * gap.length + 2 * self.params.context
-        donors = self.neighbours(gap.column, max(gap.start - reach, 0), min(gap.stop + reach, self.n_frames) - 1)[:2]
-        own, *held = self.held_splines(gap, [gap.column] + donors)
-        if not donors:
-            return {"spline": own}
-        residual = np.mean([self.positions[gap.start : gap.stop, d] - spline for d, spline in zip(donors, held)], axis=0)
-        return {"spline": own, "spline+neighbours": own + residual}
+        reach = 2 * length + 2 * self.params.context
+        donors = self.neighbour_table(columns, starts - reach, starts + length + reach - 1)[:, :2]
+        donor_members, donor_slots = np.nonzero(donors >= 0)
+        splines = self.held_splines(np.concatenate([columns, donors[donor_members, donor_slots]]),
+                                    np.concatenate([starts, starts[donor_members]]), length)
+        own, held = splines[: len(columns)], splines[len(columns) :]
+        rows = starts[donor_members, None] + np.arange(length)
+        residuals = np.zeros(donors.shape + (length, 3))
+        residuals[donor_members, donor_slots] = self.positions[rows, donors[donor_members, donor_slots, None]] - held
+        n_donors = (donors >= 0).sum(axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            corrected = own + residuals.sum(axis=1) / n_donors[:, None, None]
+        return {"spline": own, "spline+neighbours": corrected}
 
-    def neighbour_estimate(self, gap: Gap) -> np.ndarray | None:
-        """(L, 3): eq. 3.5 distances to two neighbours and a direction splined in a transported frame.
+    def neighbour_estimates(self, columns: np.ndarray, starts: np.ndarray, length: int) -> np.ndarray:
+        """(B, L, 3): eq. 3.5 distances to two neighbours and a direction splined in a transported frame.
 
         The offset of the marker from neighbour ``a`` is expressed in a frame
         whose first axis points from ``a`` to ``b`` and whose other axes are
@@ -505,34 +709,43 @@ class _GapFiller:
         slowly and are interpolated by cubic splines through ``context``
         known frames on each side, then the marker is put on the circle of
         the interpolated distances around ``a`` and ``b`` (eq. 3.5, 3.8).
-        None when fewer than two neighbours are present over the gap.
+        NaN for members with fewer than two neighbours present over the gap.
         """
-        k, e = gap.start - 1, gap.stop
-        h = self.params.context
-        lo = self.run_start(gap.column, k, h - 1)
-        hi = self.run_stop(gap.column, e, h - 1) - 1
-        neighbours = self.neighbours(gap.column, lo, hi)
-        if len(neighbours) < 2:
-            neighbours = self.neighbours(gap.column, k, e)
-            lo, hi = k, e
-        if len(neighbours) < 2:
-            return None
-        a_col, b_col = neighbours[:2]
+        k, e = starts - 1, starts + length
+        reach = self.params.context - 1
+        lo, hi = np.maximum(k - reach, 0), np.minimum(e + reach, self.n_frames - 1)
+        for i in np.nonzero(~(self.is_present(columns, lo, k) & self.is_present(columns, e, hi)))[0]:
+            lo[i] = self.run_start(int(columns[i]), int(k[i]), reach)
+            hi[i] = self.run_stop(int(columns[i]), int(e[i]), reach) - 1
+        table = self.neighbour_table(columns, lo, hi)
+        few = table[:, 1] < 0
+        table[few] = self.neighbour_table(columns[few], k[few], e[few])
+        lo[few], hi[few] = k[few], e[few]
+        estimate = np.full((len(columns), length, 3), np.nan)
         p = self.positions
-        frames = np.arange(lo, hi + 1)
-        a, b, m = p[lo : hi + 1, a_col], p[lo : hi + 1, b_col], p[lo : hi + 1, gap.column]
-        axes = _unit(b - a)
-        seed = np.eye(3)[np.argmin(np.abs(axes[0]))]
-        side = _unit(_transport(seed, axes))
-        frame = np.stack([axes, side, np.cross(axes, side)], axis=1)  # (T, 3, 3) rows = axes
-        known = (frames < gap.start) | (frames >= gap.stop)
-        offset = m - a
-        local = np.einsum("tij,tj->ti", frame[known], offset[known])
-        dist_a = np.linalg.norm(offset[known], axis=-1)
-        dist_b = np.linalg.norm(m[known] - b[known], axis=-1)
-        curves = CubicSpline(frames[known], np.column_stack([local, dist_a, dist_b]), axis=0)(frames[~known])
-        toward = np.einsum("tji,tj->ti", frame[~known], curves[:, :3])
-        return _circle_points(a[~known], b[~known], curves[:, 3], curves[:, 4], toward)
+        contexts = (k - lo) * (reach + 1) + (hi - e)  # known frames before and after the gap beyond its ends
+        for context in np.unique(contexts[table[:, 1] >= 0]):
+            before, after = divmod(int(context), reach + 1)
+            members = np.nonzero((contexts == context) & (table[:, 1] >= 0))[0]
+            frames = lo[members, None] + np.arange(length + 2 + before + after)
+            a = p[frames, table[members, 0, None]]
+            b = p[frames, table[members, 1, None]]
+            m = p[frames, columns[members, None]]
+            axes = _unit(b - a)
+            seed = np.eye(3)[np.argmin(np.abs(axes[:, 0]), axis=-1)]
+            side = _unit(_transport(seed, axes))
+            frame = np.stack([axes, side, np.cross(axes, side)], axis=-2)  # (G, T, 3, 3) rows = axes
+            known = np.r_[0 : before + 1, length + before + 1 : length + before + after + 2]
+            gap = np.arange(before + 1, before + 1 + length)
+            offset = m[:, known] - a[:, known]
+            local = np.einsum("gtij,gtj->gti", frame[:, known], offset)
+            dist_a = np.linalg.norm(offset, axis=-1)
+            dist_b = np.linalg.norm(m[:, known] - b[:, known], axis=-1)
+            curves = _interpolate(_spline_weights(tuple((known - before - 1).tolist()), length),
+                                  np.concatenate([local, dist_a[..., None], dist_b[..., None]], axis=-1))
+            toward = np.einsum("gtji,gtj->gti", frame[:, gap], curves[..., :3])
+            estimate[members] = _circle_points(a[:, gap], b[:, gap], curves[..., 3], curves[..., 4], toward)
+        return estimate
 
     def run_start(self, column: int, frame: int, reach: int) -> int:
         """First frame, at most ``reach`` back, of the run of present samples of ``column`` ending at ``frame``."""
@@ -584,30 +797,107 @@ def pca_fill(positions: np.ndarray, column: int, start: int, stop: int, variance
     -------
     (stop - start, 3) float64
     """
-    n_frames, n_markers, _ = positions.shape
-    flat = positions.reshape(n_frames, n_markers * 3)
-    complete = ~np.isnan(flat).any(axis=1)
-    if complete.sum() < 3:
-        return np.full((stop - start, 3), np.nan)
-    mean, std = flat[complete].mean(axis=0), flat[complete].std(axis=0)
+    included = np.ones((1, positions.shape[1]), bool)
+    return _pca_fill_batch(positions[None], np.array([0]), np.array([column]), included, start, stop, variance)[0]
+
+
+def _pca_fill_batch(windows: np.ndarray, window_of: np.ndarray, target: np.ndarray, included: np.ndarray,
+                    start: int, stop: int, variance: float = 0.99) -> np.ndarray:
+    """:func:`pca_fill` of a batch: marker ``target[g]`` of ``windows[window_of[g]]`` over frames ``start:stop``.
+
+    Parameters
+    ----------
+    windows : (N, F, M, 3) float
+        Metres, NaN where missing (in all of x, y, z). Frames ``start:stop``
+        count as missing for every target, whatever they hold, so the
+        members of a window can be different markers held back over the
+        same frames.
+    window_of : (G,) int
+        Each member's window.
+    target : (G,) int
+    included : (G, M) bool
+        The markers that take part (the target among them); the others are ignored.
+    start, stop : int
+    variance : float
+
+    Returns
+    -------
+    (G, stop - start, 3) float64, NaN for a member with fewer than 3 frames where all its markers are present.
+    """
+    n_windows, n_frames, n_markers, _ = windows.shape
+    n_batch = len(target)
+    members = np.arange(n_batch)
+    missing = np.isnan(windows[..., 0])  # (N, F, M)
+    complete = ~(missing[window_of] & included[:, None, :]).any(axis=-1)  # (G, F)
+    complete[:, start:stop] = False
+    n_complete = complete.sum(axis=1)
+    # moments over the complete frames as matrix products, about the first sample of each marker (so no precision
+    # is lost to the distance from the origin, and a coordinate that never moves has exactly zero spread)
+    origin = np.nan_to_num(windows[np.arange(n_windows)[:, None], np.argmax(~missing, axis=1), np.arange(n_markers)])  # (N, M, 3)
+    shifted = np.where(missing[..., None], 0.0, windows - origin[:, None]).reshape(n_windows, n_frames, n_markers * 3)
+    # members of a window usually share their complete frames, and then their moments: one set per distinct case
+    firsts = np.unique(window_of, return_index=True)[1]
+    own = ~(complete == complete[firsts[window_of]]).all(axis=1)
+    set_of = np.where(own, n_windows + np.cumsum(own) - 1, window_of)
+    set_shifted = np.concatenate([shifted, shifted[window_of[own]]]) if own.any() else shifted  # (S, F, 3M)
+    set_frames = np.concatenate([complete[firsts], complete[own]]).astype(np.float64)[:, None, :]  # (S, 1, F)
+    set_count = np.maximum(set_frames.sum(axis=2), 1.0)  # (S, 1)
+    set_mean = (set_frames @ set_shifted)[:, 0] / set_count  # (S, 3M)
+    set_covariance = ((np.swapaxes(set_shifted, 1, 2) * set_frames) @ set_shifted / set_count[:, :, None]
+                      - set_mean[:, :, None] * set_mean[:, None, :])
+    first_moment, covariance = set_mean[set_of], set_covariance[set_of]
+    std = np.sqrt(np.maximum(np.diagonal(covariance, axis1=1, axis2=2), 0.0))
     std = np.where(std > 0, std, 1.0)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        distance = np.nanmean(np.linalg.norm(positions - positions[:, [column]], axis=-1), axis=0)
-    others = np.arange(n_markers) != column
-    scale = max(float(np.median(distance[others])), 1e-9)
-    weights = np.repeat(1.0 / (1.0 + (distance / scale) ** 2), 3)
-    weighted = (flat - mean) / std * weights
+    coords = np.repeat(included, 3, axis=1)  # (G, 3M)
+    # each marker's mean distance to the target over the frames both are present; the median over the
+    # included others sets the scale of the weights
+    squared = 0.0
+    for axis in np.moveaxis(windows, -1, 0):  # (N, F, M) per axis: faster than reducing an axis of 3
+        squared = squared + (axis[window_of] - axis[window_of, :, target][:, :, None]) ** 2
+    squared[:, start:stop] = np.nan
+    distances = np.sqrt(squared)  # (G, F, M), NaN where either is missing
+    n_seen = distances.shape[1] - np.isnan(distances).sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):  # a marker never seen with the target is excluded below
+        distance = np.nansum(distances, axis=1) / n_seen
+    others = included & (np.arange(n_markers) != target[:, None]) & ~np.isnan(distance)
+    ranked = np.sort(np.where(others, distance, np.inf), axis=1)
+    n_others = np.maximum(others.sum(axis=1), 1)
+    middle = 0.5 * (ranked[members, (n_others - 1) // 2] + ranked[members, n_others // 2])
+    scale = np.maximum(middle, 1e-9)
+    weights = np.where(coords, np.repeat(1.0 / (1.0 + (distance / scale[:, None]) ** 2), 3, axis=1), 0.0)
+    factor = weights / std  # (G, 3M): coordinates are centred, divided by their spread and weighted
+    scatter = covariance * (n_complete[:, None, None] * factor[:, :, None] * factor[:, None, :])
     # principal axes from the eigenvectors of the (3M, 3M) scatter matrix: same as an SVD of the frames, far cheaper
-    eigenvalues, eigenvectors = np.linalg.eigh(weighted[complete].T @ weighted[complete])
-    eigenvalues, components = np.maximum(eigenvalues[::-1], 0.0), eigenvectors[:, ::-1].T
-    share = np.cumsum(eigenvalues) / max(float(np.sum(eigenvalues)), 1e-300)
-    missing = np.zeros(n_markers * 3, bool)
-    missing[column * 3 : column * 3 + 3] = True
-    n_keep = min(int(np.searchsorted(share, variance)) + 1, int((~missing).sum()))
-    basis = components[:n_keep].T  # (3M, K)
-    scores, *_ = np.linalg.lstsq(basis[~missing], weighted[start:stop][:, ~missing].T, rcond=None)
-    return (basis[missing] @ scores).T / weights[missing] * std[missing] + mean[missing]
+    eigenvalues, eigenvectors = np.linalg.eigh(scatter)
+    eigenvalues, components = np.maximum(eigenvalues[:, ::-1], 0.0), eigenvectors[:, :, ::-1]  # columns = axes
+    share = np.cumsum(eigenvalues, axis=1) / np.maximum(eigenvalues.sum(axis=1), 1e-300)[:, None]
+    missing_coords = 3 * target[:, None] + np.arange(3)  # (G, 3)
+    pick = (members[:, None], missing_coords)
+    known = coords.copy()
+    known[pick] = False
+    n_keep = np.minimum((share < variance).sum(axis=1) + 1, known.sum(axis=1))
+    kept = np.arange(int(n_keep.max())) < n_keep[:, None]  # (G, K)
+    basis = np.where(kept[:, None, :], components[:, :, : kept.shape[1]], 0.0)  # (G, 3M, K)
+    # least squares of the scores on the known coordinates (zero rows: the target's and the excluded markers'
+    # coordinates; zero columns: beyond a member's own components). The kept axes are orthonormal, so the normal
+    # matrix is I - T^T T with T their (3, K) target rows, and by Woodbury's identity the fill T scores is
+    # (I - T T^T)^-1 T (axes^T data): a 3 x 3 solve. Where that is near singular (an axis almost wholly in the
+    # target's own coordinates) the least squares proper, by pseudo-inverse, settles it.
+    gap_data = np.where(known[:, None, :], (shifted[window_of, start:stop] - first_moment[:, None]) * factor[:, None], 0.0)
+    projected = np.swapaxes(basis, 1, 2) @ np.swapaxes(gap_data, 1, 2)  # (G, K, L)
+    rows = basis[pick]  # (G, 3, K)
+    normal = np.eye(3) - rows @ np.swapaxes(rows, 1, 2)
+    steady = np.linalg.det(normal) > 1e-9
+    fill = np.empty((n_batch, 3, stop - start))
+    fill[steady] = np.linalg.solve(normal[steady], rows[steady] @ projected[steady])
+    unsteady = ~steady
+    if unsteady.any():
+        design = np.where(known[unsteady, :, None], basis[unsteady], 0.0)
+        fill[unsteady] = rows[unsteady] @ (np.linalg.pinv(design, rtol=None) @ np.swapaxes(gap_data[unsteady], 1, 2))
+    fill = np.swapaxes(fill, 1, 2)  # (G, L, 3)
+    estimate = fill / factor[pick][:, None] + first_moment[pick][:, None] + origin.reshape(n_windows, -1)[window_of][pick][:, None]
+    estimate[n_complete < 3] = np.nan
+    return estimate
 
 
 def motion_ranges(positions: np.ndarray) -> np.ndarray:
@@ -647,6 +937,5 @@ def fill_gaps(traces: LabeledTraces, structure: RopeStructure, params: GapParams
     filler = _GapFiller(traces, structure, params)
     # thousands of tiny factorisations: BLAS threads only add overhead (3x slower on a shared 2-core machine)
     with threadpool_limits(limits=1, user_api="blas"):
-        for gap in order_gaps(find_gaps(traces.present), traces.positions):
-            filler.fill(gap)
+        filler.fill_all(order_gaps(find_gaps(traces.present), traces.positions))
     return traces.replace(positions=filler.positions, provenance=filler.provenance)

@@ -48,8 +48,30 @@ def is_stretched(positions: np.ndarray, structure: RopeStructure, alpha: float) 
 
     A segment with a missing marker is not stretched.
     """
-    ratios = stretch_ratios(positions, structure)
-    return np.nan_to_num(ratios, nan=0.0) > 1.0 + alpha
+    return are_segments_stretched(positions, *structure.segments(), alpha)
+
+
+def are_segments_stretched(positions: np.ndarray, pairs: np.ndarray, rest: np.ndarray, alpha: float) -> np.ndarray:
+    """:func:`is_stretched` for segments already listed by ``RopeStructure.segments``.
+
+    Parameters
+    ----------
+    positions : (..., M, 3) float
+        Marker positions in metres; NaN for a gap.
+    pairs : (S, 2) int
+        Trace columns of each segment's two markers.
+    rest : (S,) float
+        Rest lengths in metres.
+    alpha : float
+        Stretch tolerance of eq. 3.4.
+
+    Returns
+    -------
+    (..., S) bool
+        Longer than ``(1 + alpha)`` x rest length; False where a marker is missing
+        (a NaN ratio compares False).
+    """
+    return segment_lengths(positions, pairs) / rest > 1.0 + alpha
 
 
 def segments_of_traces(structure: RopeStructure, n_markers: int) -> list[np.ndarray]:

@@ -38,7 +38,7 @@ import numpy as np
 from nrusd.capture.model import LabeledTraces, Provenance
 from nrusd.errors import ParameterError, require
 from nrusd.repair.gaps import find_gaps
-from nrusd.repair.stretch import check_alpha, is_stretched, segments_of_traces
+from nrusd.repair.stretch import are_segments_stretched, check_alpha, segments_of_traces
 from nrusd.rope.structure import RopeStructure
 
 METHODS = ("case", "brute")
@@ -85,26 +85,51 @@ class SwapReport:
         return len(self.swaps)
 
 
-def _close_pass_events(positions: np.ndarray, columns: np.ndarray, min_dist: float, first: int) -> list[tuple[int, int, int, int]]:
-    """(start, stop, x, y) episodes from ``first`` on where two traces' samples are closer than ``min_dist``."""
-    events = []
-    n_frames = positions.shape[0]
-    chunk = max(1, 2_000_000 // max(len(columns) ** 2, 1))
-    close_frames: dict[tuple[int, int], list[np.ndarray]] = {}
-    upper = np.triu(np.ones((len(columns), len(columns)), bool), 1)
-    for lo in range(first, n_frames, chunk):
-        block = positions[lo : lo + chunk][:, columns]
-        distance = np.linalg.norm(block[:, :, None] - block[:, None, :], axis=-1)
-        f, i, j = np.nonzero((np.nan_to_num(distance, nan=np.inf) < min_dist) & upper)
-        for key in set(zip(i.tolist(), j.tolist())):
-            mask = (i == key[0]) & (j == key[1])
-            close_frames.setdefault(key, []).append(lo + f[mask])
-    for (i, j), frames in close_frames.items():
-        frames = np.concatenate(frames)
-        breaks = np.nonzero(np.diff(frames) > 1)[0]
-        for start, stop in zip(np.r_[frames[0], frames[breaks + 1]], np.r_[frames[breaks], frames[-1]]):
-            events.append((int(start), int(stop), int(columns[i]), int(columns[j])))
-    return events
+# Sweep direction of the close-pass search: oblique, so markers lined up along a coordinate axis (a rope
+# hanging straight down, ropes side by side) do not all project onto the same spot
+_SWEEP_DIRECTION = np.array([1.0, 0.618, 0.382]) / np.linalg.norm([1.0, 0.618, 0.382])
+
+
+def _close_pairs(positions: np.ndarray, columns: np.ndarray, min_dist: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(frames, i, j), i < j: pairs of ``columns`` (indices into it) whose samples are closer than ``min_dist``.
+
+    Sweep and prune: within each frame the samples are sorted by their
+    projection on one direction, and only pairs whose projections lie closer
+    than ``min_dist`` (a necessary condition) have their distance computed;
+    the k-th sorted neighbours are tried for k = 1, 2, ... until no frame has
+    a pair that close.
+    """
+    projection = (positions @ _SWEEP_DIRECTION)[:, columns]  # NaN for a gap: sorted last, never close
+    order = np.argsort(projection, axis=1)
+    projection = np.take_along_axis(projection, order, axis=1)
+    reach = min_dist * (1.0 + 1e-9) + 1e-12  # margin for rounding in the projection
+    frames, first, second = [], [], []
+    for k in range(1, len(columns)):
+        f, s = np.nonzero(projection[:, k:] - projection[:, :-k] < reach)
+        if not len(f):
+            break  # the projections are sorted, so k + 1 apart they are farther still
+        a, b = order[f, s], order[f, s + k]
+        # the same distance as a full pairwise computation gives, bit for bit
+        close = np.linalg.norm(positions[f, columns[a]] - positions[f, columns[b]], axis=-1) < min_dist
+        frames.append(f[close])
+        first.append(np.minimum(a, b)[close])
+        second.append(np.maximum(a, b)[close])
+    if not frames:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64)
+    return np.concatenate(frames), np.concatenate(first), np.concatenate(second)
+
+
+def _episodes(frames: np.ndarray, i: np.ndarray, j: np.ndarray, columns: np.ndarray) -> list[tuple[int, int, int, int]]:
+    """(start, stop, x, y) runs of consecutive frames in which the pair ``columns[i], columns[j]`` is close."""
+    if not len(frames):
+        return []
+    order = np.lexsort((frames, j, i))  # by pair, then in time
+    frames, i, j = frames[order], i[order], j[order]
+    # an episode ends where the pair changes or a frame is skipped
+    is_end = np.r_[(np.diff(frames) != 1) | (np.diff(i) != 0) | (np.diff(j) != 0), True]
+    stops = np.nonzero(is_end)[0]
+    starts = np.r_[0, stops[:-1] + 1]
+    return list(zip(frames[starts].tolist(), frames[stops].tolist(), columns[i[starts]].tolist(), columns[j[starts]].tolist()))
 
 
 def _resume_events(present: np.ndarray, columns: np.ndarray, max_gap_len: int, first: int) -> list[tuple[int, int, int, int]]:
@@ -113,25 +138,33 @@ def _resume_events(present: np.ndarray, columns: np.ndarray, max_gap_len: int, f
             if gap.start > 0 and gap.length > max_gap_len and first <= gap.stop < present.shape[0]]
 
 
-def _confirmed(positions: np.ndarray, structure: RopeStructure, alpha: float, frame: int, n_after: int,
+def _stretch_counts(positions: np.ndarray, pairs: np.ndarray, rest: np.ndarray, alpha: float, frames: slice,
+                    source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per frame of ``frames``, stretched segments (eq. 3.4) among those the move touches: ((n,) as the data
+    are, (n,) with columns ``source`` moved into ``target``). The other segments are the same either way."""
+    column_of = np.arange(positions.shape[1])
+    column_of[target] = source
+    touched = np.isin(pairs, target).any(axis=1)
+    pairs, rest = pairs[touched], rest[touched]
+    window = positions[frames]
+    return (are_segments_stretched(window, pairs, rest, alpha).sum(axis=1),
+            are_segments_stretched(window, column_of[pairs], rest, alpha).sum(axis=1))
+
+
+def _confirmed(positions: np.ndarray, pairs: np.ndarray, rest: np.ndarray, alpha: float, frame: int, n_after: int,
                source: np.ndarray, target: np.ndarray) -> bool:
     """Whether moving columns ``source`` into ``target`` from ``frame`` leaves fewer stretched segment-frames
     over ``frame..frame + n_after`` than leaving them (one frame's evidence can be a passing glitch)."""
-    window = positions[frame : frame + n_after + 1]
-    trial = window.copy()
-    trial[:, target] = window[:, source]
-    return int(is_stretched(trial, structure, alpha).sum()) < int(is_stretched(window, structure, alpha).sum())
+    as_is, moved = _stretch_counts(positions, pairs, rest, alpha, slice(frame, frame + n_after + 1), source, target)
+    return int(moved.sum()) < int(as_is.sum())
 
 
-def _exchange_stop(positions: np.ndarray, structure: RopeStructure, alpha: float, frame: int,
+def _exchange_stop(positions: np.ndarray, pairs: np.ndarray, rest: np.ndarray, alpha: float, frame: int,
                    source: np.ndarray, target: np.ndarray) -> int:
     """One past the last frame of the exchange from ``frame``: it lasts until the first frame where it would
     stretch more segments than the data as they are (the tracker swapped back), else to the end."""
-    window = positions[frame:]
-    trial = window.copy()
-    trial[:, target] = window[:, source]
-    worse = is_stretched(trial, structure, alpha).sum(axis=1) > is_stretched(window, structure, alpha).sum(axis=1)
-    hits = np.nonzero(worse)[0]
+    as_is, moved = _stretch_counts(positions, pairs, rest, alpha, slice(frame, None), source, target)
+    hits = np.nonzero(moved > as_is)[0]
     return frame + int(hits[0]) if len(hits) else positions.shape[0]
 
 
@@ -156,40 +189,81 @@ class _CaseRepair:
     def __init__(self, traces: LabeledTraces, structure: RopeStructure, params: SwapParams) -> None:
         self.positions = traces.positions.copy()
         self.provenance = traces.provenance.copy()
-        self.structure, self.params = structure, params
+        self.params = params
         self.columns = np.concatenate(structure.ropes) if structure.ropes else np.zeros(0, np.int64)
+        self.index_of = np.full(traces.n_markers, -1)
+        self.index_of[self.columns] = np.arange(len(self.columns))
         self.incident = segments_of_traces(structure, traces.n_markers)
+        self.pairs, self.rest = structure.segments()
+        self.incidence = np.zeros((len(self.pairs), traces.n_markers))  # (S, M) 1 where a segment ends at a trace
+        self.incidence[np.arange(len(self.pairs))[:, None], self.pairs] = 1.0
+        # Per frame, worked out when an event first looks at it and again after an exchange through it:
+        # (F, S) eq. 3.4 of every segment, (F, M) whether any segment of a trace is stretched
+        self.stretched = np.zeros((traces.n_frames, len(self.pairs)), bool)
+        self.is_touched = np.zeros((traces.n_frames, traces.n_markers), bool)
+        self.is_known = np.zeros(traces.n_frames, bool)
+        # (frames, i, j) close passes of columns[i] and columns[j]; an exchange relabels them, as the
+        # distances between the samples stay the same
+        self.close = _close_pairs(self.positions, self.columns, params.min_dist)
         self.n_candidates = 0
+
+    def know_stretch(self, rows: np.ndarray) -> None:
+        """Work out the stretch state of the frames ``rows`` (sorted) not known yet."""
+        rows = rows[~self.is_known[rows]]
+        if len(rows):
+            stretched = are_segments_stretched(self.positions[rows], self.pairs, self.rest, self.params.alpha)
+            self.stretched[rows] = stretched
+            self.is_touched[rows] = stretched @ self.incidence > 0
+            self.is_known[rows] = True
 
     def candidates(self, first: int) -> list[tuple[int, int, int, int]]:
         present = self.provenance != Provenance.MISSING
-        events = _close_pass_events(self.positions, self.columns, self.params.min_dist, first)
+        frames, i, j = self.close
+        later = frames >= first
+        events = _episodes(frames[later], i[later], j[later], self.columns)
         events += _resume_events(present, self.columns, self.params.max_gap_len, first)
-        return sorted(e for e in events if e[0] >= first)
+        events = sorted(e for e in events if e[0] >= first)
+        if events:  # the frames the events will look at, in one go
+            starts, stops = np.array([e[:2] for e in events]).T
+            edges = np.zeros(self.positions.shape[0] + 1, np.int64)
+            np.add.at(edges, starts, 1)
+            np.add.at(edges, np.minimum(stops + self.params.n_after, self.positions.shape[0] - 1) + 1, -1)
+            self.know_stretch(np.nonzero(np.cumsum(edges[:-1]) > 0)[0])
+        return events
+
+    def exchange(self, frames: slice, x: int, partner: int) -> None:
+        """Exchange the data of columns ``x`` and ``partner`` over ``frames``, keeping the derived state."""
+        pair = np.array([x, partner])
+        _exchange(self.positions, self.provenance, frames, pair, pair[::-1])
+        self.is_known[frames] = False
+        close_frames, i, j = self.close
+        inside = (close_frames >= frames.start) & (close_frames < frames.stop)
+        relabel = np.arange(len(self.columns))
+        relabel[self.index_of[pair]] = self.index_of[pair[::-1]]
+        a, b = relabel[i[inside]], relabel[j[inside]]
+        i[inside], j[inside] = np.minimum(a, b), np.maximum(a, b)
 
     def try_event(self, event: tuple[int, int, int, int]) -> tuple[int, int, int] | None:
         start, stop, x, y = event
-        partners = [y] if y >= 0 else [int(c) for c in self.columns if c != x]
+        partners = np.array([y]) if y >= 0 else self.columns[self.columns != x]
         last = min(stop + self.params.n_after, self.positions.shape[0] - 1)
-        for frame in range(start, last + 1):
-            stretched = is_stretched(self.positions[frame], self.structure, self.params.alpha)
-            if not stretched[self.incident[x]].any():
-                continue
-            for partner in partners:
+        alpha = self.params.alpha
+        self.know_stretch(np.arange(start, last + 1))
+        for frame in (start + np.nonzero(self.is_touched[start : last + 1, x])[0]).tolist():
+            stretched = self.stretched[frame]
+            for partner in partners[self.is_touched[frame, partners]].tolist():  # rule (1): both markers' related segments stretched
                 related = np.union1d(self.incident[x], self.incident[partner])
-                if not stretched[self.incident[partner]].any():
-                    continue  # rule (1): both markers' related segments stretched
                 trial = self.positions[frame].copy()
                 trial[[x, partner]] = trial[[partner, x]]
-                after = is_stretched(trial, self.structure, self.params.alpha)
+                after = are_segments_stretched(trial, self.pairs, self.rest, alpha)
                 corrected = stretched[related] & ~after[related]
                 pair = np.array([x, partner])
                 if corrected.any() and after[related].sum() < stretched[related].sum() and _confirmed(  # rule (2)
-                        self.positions, self.structure, self.params.alpha, frame, self.params.n_after, pair, pair[::-1]):
+                        self.positions, self.pairs, self.rest, alpha, frame, self.params.n_after, pair, pair[::-1]):
                     # the stretch shows some frames after the labels crossed: exchange from the crossing on
                     first = frame if y < 0 else _crossing_frame(self.positions, x, partner, start, frame)
-                    stop = _exchange_stop(self.positions, self.structure, self.params.alpha, frame, pair, pair[::-1])
-                    _exchange(self.positions, self.provenance, slice(first, stop), pair, pair[::-1])
+                    stop = _exchange_stop(self.positions, self.pairs, self.rest, alpha, frame, pair, pair[::-1])
+                    self.exchange(slice(first, stop), x, partner)
                     return first, x, partner
         return None
 
@@ -213,15 +287,16 @@ class _CaseRepair:
 def _brute_force(traces: LabeledTraces, structure: RopeStructure, params: SwapParams):
     positions = traces.positions.copy()
     provenance = traces.provenance.copy()
-    pairs, _ = structure.segments()
+    pairs, rest = structure.segments()
     rope_of = structure.rope_of_trace(traces.n_markers)
     neighbours = [set() for _ in range(traces.n_markers)]
     for a, b in pairs:
         neighbours[a].add(int(b))
         neighbours[b].add(int(a))
     swaps, capped, n_candidates = [], [], 0
+    all_stretched = are_segments_stretched(positions, pairs, rest, params.alpha)  # (F, S), redone after each exchange
     for frame in range(traces.n_frames):
-        stretched = is_stretched(positions[frame], structure, params.alpha)
+        stretched = all_stretched[frame]
         if not stretched.any():
             continue
         n_candidates += 1
@@ -235,20 +310,21 @@ def _brute_force(traces: LabeledTraces, structure: RopeStructure, params: SwapPa
         perms = np.array(list(itertools.permutations(range(len(involved)))))
         trial = np.repeat(positions[frame][None], len(perms), axis=0)
         trial[:, involved] = positions[frame, involved][perms]
-        counts = is_stretched(trial, structure, params.alpha).sum(axis=1)
+        counts = are_segments_stretched(trial, pairs, rest, params.alpha).sum(axis=1)
         n_moved = (perms != np.arange(len(involved))).sum(axis=1)
         # fewest stretched segments, then the fewest markers moved; the identity (permutation 0) wins ties
         best = int(np.lexsort((n_moved, counts))[0])
         source = involved[perms[best]]
         moved = source != involved
-        if counts[best] < counts[0] and _confirmed(positions, structure, params.alpha, frame, params.n_after,
+        if counts[best] < counts[0] and _confirmed(positions, pairs, rest, params.alpha, frame, params.n_after,
                                                    source[moved], involved[moved]):
             first = frame
             if moved.sum() == 2:  # a plain exchange: from where the two came closest, as in the case-based method
                 a, b = involved[moved]
                 first = _crossing_frame(positions, int(a), int(b), max(frame - params.n_after, 0), frame)
-            stop = _exchange_stop(positions, structure, params.alpha, frame, source[moved], involved[moved])
+            stop = _exchange_stop(positions, pairs, rest, params.alpha, frame, source[moved], involved[moved])
             _exchange(positions, provenance, slice(first, stop), source[moved], involved[moved])
+            all_stretched[first:stop] = are_segments_stretched(positions[first:stop], pairs, rest, params.alpha)
             swaps.append((first, int(involved[moved][0]), int(source[moved][0])))
     messages = ()
     if capped:

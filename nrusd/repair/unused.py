@@ -58,6 +58,30 @@ def _gap_ends(present: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             np.concatenate([f_left, f_right + 1]))
 
 
+def _new_gap_ends(present: np.ndarray, frames: np.ndarray, columns: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_gap_ends` that have one of the just-filled samples ``(frames, columns)`` as their reference,
+    in the same order (ends whose previous frame is the reference first, each kind by frame, then column)."""
+    order = np.lexsort((columns, frames))
+    frames, columns = frames[order], columns[order]
+    n_frames = present.shape[0]
+    ends = []
+    for step in (1, -1):  # the next frame (a gap's first sample), then the previous one (its last)
+        target = frames + step
+        inside = (target >= 0) & (target < n_frames)
+        is_end = np.zeros(len(frames), bool)
+        is_end[inside] = ~present[target[inside], columns[inside]]
+        ends.append((target[is_end], columns[is_end], frames[is_end]))
+    return tuple(np.concatenate(parts) for parts in zip(*ends))
+
+
+def _points_in_frames(offsets: np.ndarray, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(slots, points): for every entry of ``frames``, its index and each of the frame's points (CSR ``offsets``)."""
+    counts = offsets[frames + 1] - offsets[frames]
+    slots = np.repeat(np.arange(len(frames)), counts)
+    ranks = np.arange(len(slots)) - np.repeat(np.cumsum(counts) - counts, counts)
+    return slots, offsets[frames][slots] + ranks
+
+
 def _is_predicted(positions: np.ndarray, frames: np.ndarray, columns: np.ndarray, references: np.ndarray,
                   candidates: np.ndarray, max_error: float) -> np.ndarray:
     """(N,) bool: ``candidates (N, 3)`` within ``max_error`` m of the trace's constant-velocity prediction.
@@ -119,11 +143,14 @@ def add_unused(
                 return False  # eq. 3.4 (corrected): would stretch a segment
         return True
 
+    # Only the first round looks at every gap end. An end that is not filled in a round never is later:
+    # its candidates only lose locations to other ends, its prediction only gains a sample to go by,
+    # and a rope neighbour once present only vetoes more; so later rounds look only at the ends that
+    # the samples just added are the reference of.
+    present = provenance != Provenance.MISSING
+    frames, columns, references = _gap_ends(present)
     for _ in range(params.max_rounds):
-        frames, columns, references = _gap_ends(provenance != Provenance.MISSING)
-        counts = offsets[frames + 1] - offsets[frames]
-        slot = np.repeat(np.arange(len(frames)), counts)
-        point = np.concatenate([np.arange(offsets[f], offsets[f + 1]) for f in frames]) if len(frames) else np.zeros(0, np.int64)
+        slot, point = _points_in_frames(offsets, frames)
         keep = available[point]
         slot, point = slot[keep], point[keep]
         distance = np.linalg.norm(unused.positions[point] - positions[references[slot], columns[slot]], axis=-1)
@@ -131,18 +158,21 @@ def add_unused(
         near &= _is_predicted(positions, frames[slot], columns[slot], references[slot], unused.positions[point],
                               params.max_prediction_error)
         slot, point, distance = slot[near], point[near], distance[near]
-        added = 0
-        for index in np.argsort(distance, kind="stable"):  # eq. 3.9: nearest pairs first, each used once
+        added_frames, added_columns = [], []
+        for index in np.argsort(distance, kind="stable").tolist():  # eq. 3.9: nearest pairs first, each used once
             frame, column, p = int(frames[slot[index]]), int(columns[slot[index]]), int(point[index])
-            if not available[p] or provenance[frame, column] != Provenance.MISSING:
+            if not available[p] or present[frame, column]:
                 continue
             if fits(frame, column, unused.positions[p]):
                 positions[frame, column] = unused.positions[p]
                 provenance[frame, column] = Provenance.RECOVERED_UNUSED
+                present[frame, column] = True
                 available[p] = False
-                added += 1
-        if added == 0:
+                added_frames.append(frame)
+                added_columns.append(column)
+        if not added_frames:
             break
+        frames, columns, references = _new_gap_ends(present, np.array(added_frames), np.array(added_columns))
     frame_of = unused.frame_of_point()[available]
     remaining = UnlabeledFrames(
         positions=unused.positions[available],

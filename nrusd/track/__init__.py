@@ -10,7 +10,11 @@ The whole rope chain (track, swaps, gaps, unused data, iterate) is
 from nrusd.track.actor import RopeSelection, SeparatedTracks, track_rope_and_actor
 from nrusd.track.clustering import PrefixClusters, cluster_stationary_prefix
 from nrusd.track.forward_difference import forward_difference_weights, predict_positions
-from nrusd.track.structure import infer_rope_structure, rest_positions, structure_from_ids
+from nrusd.track.structure import (
+    infer_rope_structure,
+    rest_positions,
+    structure_from_ids,
+)
 from nrusd.track.tracker import (
     LabelingScores,
     TrackParams,

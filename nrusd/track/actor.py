@@ -118,8 +118,8 @@ def track_rope_and_actor(
     """Track rope markers through noise with temporary markers and the actor's markers as plain traces (3.4.5).
 
     With ``params.consensus`` the tracking runs for each of
-    :meth:`TrackParams.consensus_variants` and keeps the samples all agree
-    on (:func:`nrusd.track.tracker.agree_sources`).
+    :meth:`TrackParams.consensus_variants` (in one lockstep pass) and keeps
+    the samples all agree on (:func:`nrusd.track.tracker.agree_sources`).
 
     Parameters
     ----------
@@ -144,11 +144,10 @@ def track_rope_and_actor(
     structure = structure_from_rest(clusters.means, np.nonzero(is_rope)[0], params)
     if progress is not None:
         progress(n_prefix)
-    runs = [track_from_prefix(work, variant, clusters.source, clusters.means,
-                              temporary=StructuralEstimate(structure, clusters.n_traces, *direction_weights,
-                                                           emit_temporary=True),
-                              segments=structure.segments(), progress=progress)
-            for variant in params.consensus_variants()]
+    runs = track_from_prefix(work, params.consensus_variants(), clusters.source, clusters.means,
+                             temporary=StructuralEstimate(structure, clusters.n_traces, *direction_weights,
+                                                          emit_temporary=True),
+                             segments=structure.segments(), progress=progress)
     source, temporary, is_temporary = runs[0]
     disputed = np.zeros(0, dtype=np.int64)
     if len(runs) > 1:

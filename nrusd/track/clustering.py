@@ -6,6 +6,12 @@ trace whose running mean position is nearest, provided it moved no more
 than ``gamma`` along any axis; a location no trace takes starts a new
 trace. Traces with fewer than ``minPoints`` locations are discarded and
 their locations become unused data.
+
+A marker reconstructed twice a few millimetres apart (a split duplicate,
+2.4.1) starts a second trace beside the first. Two markers cannot lie
+closer than a marker's diameter, so of two prefix traces whose means are
+closer than ``duplicate_distance`` only the one with more locations is
+kept; the other's locations become unused data too.
 """
 from __future__ import annotations
 
@@ -65,8 +71,21 @@ def keep_closest(point_index: np.ndarray, distance: np.ndarray) -> np.ndarray:
     return keep
 
 
+def _without_split_duplicates(kept: np.ndarray, means: np.ndarray, counts: np.ndarray, distance: float) -> np.ndarray:
+    """``kept (K,)`` trace numbers without the smaller of any two whose ``means (K, 3)`` are within ``distance``."""
+    pairs = cKDTree(means).query_pairs(distance, output_type="ndarray")
+    if not len(pairs):
+        return kept
+    # the fuller trace of each close pair stays; look at the fullest first so a chain of duplicates keeps one
+    drop = np.zeros(len(kept), dtype=bool)
+    for a, b in sorted(pairs.tolist(), key=lambda pair: -max(counts[pair[0]], counts[pair[1]])):
+        if not (drop[a] or drop[b]):
+            drop[b if (counts[a], -a) >= (counts[b], -b) else a] = True
+    return kept[~drop]
+
+
 def cluster_stationary_prefix(
-    frames: UnlabeledFrames, n_prefix: int, gamma: np.ndarray, min_points: int
+    frames: UnlabeledFrames, n_prefix: int, gamma: np.ndarray, min_points: int, duplicate_distance: float = 0.0
 ) -> PrefixClusters:
     """Group the prefix frames' locations into stationary traces (3.4.1, first round).
 
@@ -80,6 +99,9 @@ def cluster_stationary_prefix(
         Maximum allowed movement along x, y and z from a trace's running mean, metres.
     min_points : int
         A trace needs at least this many locations to be kept (minPoints).
+    duplicate_distance : float
+        Of two traces whose means are closer than this (metres), only the
+        one with more locations is kept (split duplicates, 2.4.1); 0 keeps both.
 
     Returns
     -------
@@ -135,6 +157,8 @@ def cluster_stationary_prefix(
     require(len(kept) > 0, CaptureContentError,
             f"no trace in the stationary prefix has min_points={min_points} locations; "
             "is the prefix really stationary (gamma) and long enough?")
+    if duplicate_distance > 0:
+        kept = _without_split_duplicates(kept, sums[kept] / counts[kept, None], counts[kept], duplicate_distance)
     column_of = np.full(n_traces, -1, dtype=np.int64)
     column_of[kept] = np.arange(len(kept))
     source = np.full((n_prefix, len(kept)), -1, dtype=np.int64)

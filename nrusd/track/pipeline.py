@@ -12,12 +12,12 @@ data is added before the gaps are filled; each new round starts from the
 measured and recovered samples again (the previous round's fill is
 dropped), so better swap repair and new additions reshape the fill.
 
-Tracking runs twice without an actor: a first pass gives traces from
-which the rope structure is inferred (or the user's structure is mapped
-onto), and a second pass is steered by that structure (gap bridging with
-eq. 3.10 and the stretch gate of eq. 3.4, see :func:`track_markers`) --
-by default three variants of it, keeping only the samples they agree on
-(``TrackParams.consensus``).
+Without an actor the rope structure comes from the stationary prefix (its
+first round of clustering), or the user's ropes are mapped onto the prefix
+traces; the second round is then steered by it (gap bridging with eq. 3.10
+and the stretch gate of eq. 3.4, see :func:`track_markers`) -- by default
+three variants of it in one lockstep pass, keeping only the samples they
+agree on (``TrackParams.consensus``).
 """
 from __future__ import annotations
 
@@ -41,9 +41,10 @@ from nrusd.track.tracker import (
     CAPTURED_CODES,
     TrackParams,
     TrackResult,
-    agree_on,
+    assemble_result,
     match_source,
     score_labeling,
+    start_tracking,
     track_markers,
     unused_frames,
 )
@@ -157,7 +158,9 @@ def _noise_near_ropes(traces: LabeledTraces, unused: UnlabeledFrames, structure:
     # frames far apart along a fourth axis, so one tree answers every frame's query
     separation = 10.0 * radius + 1e3
     samples = np.column_stack([traces.positions[frame_index, column], frame_index * separation])
-    queries = np.column_stack([unused.positions, unused.frame_of_point() * separation])
+    unused_frame = unused.frame_of_point()
+    nearby = np.isin(unused_frame, frame_index)  # only frames with a synthesized sample can count
+    queries = np.column_stack([unused.positions[nearby], unused_frame[nearby] * separation])
     distance, nearest = cKDTree(samples).query(queries, distance_upper_bound=radius)
     near = nearest < len(samples)
     np.add.at(counts, rope_of[column[nearest[near]]], 1)
@@ -201,46 +204,39 @@ def label_ropes(
     reverse: bool = False,
     progress: Callable[[int], None] | None = None,
 ) -> tuple[TrackResult, RopeStructure]:
-    """Label a rope scene plainly (3.4.1), then steered by the rope structure found from it.
+    """Label a rope scene steered by the rope structure of its stationary prefix (3.4, 3.4.1).
 
-    With ``params.consensus`` the steered pass runs for each of
-    :meth:`TrackParams.consensus_variants` and keeps the samples they agree
-    on (:func:`nrusd.track.tracker.agree_on`).
+    The structure (ropes, marker order, rest lengths) is inferred from the
+    prefix traces of the first round of clustering, or the user's ropes are
+    mapped onto them; the second round then tracks steered by it. With
+    ``params.consensus`` it runs each of :meth:`TrackParams.consensus_variants`
+    (in one lockstep pass) and keeps the samples they agree on
+    (:func:`nrusd.track.tracker.agree_sources`).
 
     Parameters
     ----------
     frames : UnlabeledFrames
     params : TrackParams
     user_ropes : dict, optional
-        ``{"ropes": [[trace id, ...], ...], "rest_lengths": [[m, ...], ...]}`` instead of inferring.
+        ``{"ropes": [[trace id, ...], ...], "rest_lengths": [[m, ...], ...]}`` instead of inferring;
+        trace ids are the prefix cluster numbers, as ``nrusd track`` numbers its traces.
     reverse : bool
     progress : callable, optional
-        Told about the frames of both passes.
+        Told about the frames tracked.
 
     Returns
     -------
     (TrackResult, RopeStructure)
-        The second pass's labeling (same trace ids as the first) and the structure over its columns.
+        The labeling and the structure over its columns.
     """
-    first = track_markers(frames, params, reverse=reverse, progress=progress)
+    work, _, n_prefix, clusters = start_tracking(frames, params, reverse)
+    prefix = assemble_result(work.slice_frames(0, n_prefix), clusters.source, n_prefix).traces  # in processing order
     if user_ropes is not None:
-        structure = structure_from_ids(first.traces, user_ropes["ropes"], first.stationary_frames,
-                                       rest_lengths=user_ropes.get("rest_lengths"), at_end=reverse)
+        structure = structure_from_ids(prefix, user_ropes["ropes"], n_prefix, rest_lengths=user_ropes.get("rest_lengths"))
     else:
-        structure = infer_rope_structure(first.traces, first.stationary_frames, params, at_end=reverse)
-    steered = [track_markers(frames, variant, reverse=reverse, structure=structure, progress=progress)
-               for variant in params.consensus_variants()]
-    return (steered[0] if len(steered) == 1 else agree_on(steered, frames)), structure
-
-
-def n_label_passes(params: TrackParams, *, with_actor: bool = False) -> int:
-    """How many times labeling tracks the whole capture (for progress bars).
-
-    :func:`label_ropes` runs a plain pass and then the steered consensus
-    variants; with an actor (3.4.5, :func:`nrusd.track.track_rope_and_actor`)
-    only the variants run.
-    """
-    return len(params.consensus_variants()) + (0 if with_actor else 1)
+        structure = infer_rope_structure(prefix, n_prefix, params)
+    steered = track_markers(frames, params, reverse=reverse, structure=structure, consensus=True, progress=progress)
+    return steered, structure
 
 
 def _label_traces(frames, params, rope_selection, user_ropes, reverse, progress):

@@ -218,6 +218,18 @@ class StructuralEstimate:
         self.seen_i = np.full((n_traces, 3), np.nan)
         self.seen_j = np.full((n_traces, 3), np.nan)
 
+    def repeated(self, n_copies: int) -> StructuralEstimate:
+        """The same estimate, with fresh sightings, over ``n_copies`` copies of the traces stacked side by side."""
+        n_traces = len(self.enabled)
+        copy = StructuralEstimate(RopeStructure(ropes=(), rest_lengths=()), n_copies * n_traces, self.alpha, self.beta,
+                                  emit_temporary=self.emit_temporary)
+        copy.enabled = np.tile(self.enabled, n_copies)
+        shift = np.repeat(np.arange(n_copies) * n_traces, n_traces)
+        for name in ("adjacent", "across_from", "across_to"):
+            column = np.tile(getattr(self, name), n_copies)
+            setattr(copy, name, np.where(column >= 0, column + shift, -1))
+        return copy
+
     def observe(self, located: np.ndarray, matched: np.ndarray) -> None:
         """Remember where each matched marker and its neighbour were (the ``k`` of eq. 3.5)."""
         self.seen_i[matched] = located[matched]

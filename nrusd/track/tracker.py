@@ -27,19 +27,23 @@ A trace found again restarts its differences from that sample.
 """
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass, field, replace
-from typing import Callable, Protocol
+from typing import Callable, Protocol, Sequence
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
+from scipy.spatial.distance import cdist
 
 from nrusd.capture.model import LabeledTraces, Provenance, UnlabeledFrames
 from nrusd.errors import CaptureContentError, ParameterError, require
 from nrusd.rope.structure import RopeStructure
-from nrusd.track.clustering import PrefixClusters, cluster_stationary_prefix, keep_closest
-from nrusd.track.forward_difference import MAX_ORDER, predict_positions, weight_table
+from nrusd.track.clustering import (
+    PrefixClusters,
+    cluster_stationary_prefix,
+    keep_closest,
+)
+from nrusd.track.forward_difference import MAX_ORDER, weight_table
 from nrusd.track.structure import StructuralEstimate
 
 # samples that are an input location, as measured or moved unchanged by repair (swaps 3.4.2, unused data 3.4.4)
@@ -61,6 +65,10 @@ class TrackParams:
     min_points: int = field(
         default=0,  # 3.4.1 minPoints; 0 = a quarter of the prefix frames, the ratio of Fig. 4.9
         metadata={"help": "3.4.1 minPoints: locations a prefix trace needs to be kept; 0 = a quarter of the prefix"})
+    duplicate_distance: float = field(
+        default=0.008,  # 2.4.1 split duplicates lie "slightly" apart (rigs: 2-5 mm); markers (>= 9 mm) cannot be closer
+        metadata={"help": "of two prefix traces closer than this (metres), only the fuller is kept (split duplicates, "
+                          "2.4.1); 0 = keep both"})
     order: int = field(
         default=2,  # eq. 3.1-3.2 s; 2 = constant velocity, the most robust to jitter at 100 Hz
         metadata={"help": "eq. 3.1-3.2: forward-differencing order s (1 hold, 2 velocity, 3 acceleration); "
@@ -114,6 +122,8 @@ class TrackParams:
                 f"gamma must be three positive lengths in metres, got {self.gamma!r}")
         object.__setattr__(self, "gamma", gamma)
         require(self.min_points >= 0, ParameterError, f"min_points must be >= 0, got {self.min_points}")
+        require(np.isfinite(self.duplicate_distance) and self.duplicate_distance >= 0, ParameterError,
+                f"duplicate_distance must be a length >= 0, got {self.duplicate_distance}")
         require(1 <= self.order <= MAX_ORDER, ParameterError, f"order must be 1..{MAX_ORDER}, got {self.order}")
         require(np.isfinite(self.order_residual_decay) and 0 < self.order_residual_decay <= 1, ParameterError,
                 f"order_residual_decay must be in (0, 1], got {self.order_residual_decay}")
@@ -215,6 +225,9 @@ class TemporaryMarkerModel(Protocol):
         ``located`` (M, 3) holds this frame's locations where found, the predictions elsewhere.
         """
 
+    def repeated(self, n_copies: int) -> TemporaryMarkerModel:
+        """The same model, fresh, over ``n_copies`` copies of the traces stacked side by side (lockstep variants)."""
+
 
 @dataclass
 class _TrackState:
@@ -309,9 +322,9 @@ class FrameLocations:
     and larger ones with ``scipy.spatial.cKDTree``.
     """
 
-    # measured, build + one query: 23 vs 49 us at 55 traces x 60 locations, 211 vs 237 us at 200 x 200,
-    # 713 vs 266 us at 300 x 300 (one core, Dec 2026)
-    DENSE_PAIRS = 40_000
+    # measured, build + one query (cdist vs cKDTree): 25 vs 72 us at 55 traces x 60 locations, 140 vs 172 us
+    # at 200 x 200, 289 vs 166 us at 300 x 300 (one core, Dec 2026)
+    DENSE_PAIRS = 60_000
 
     def __init__(self, locations: np.ndarray, n_traces: int) -> None:
         self.locations = locations
@@ -319,8 +332,6 @@ class FrameLocations:
         if len(locations) * n_traces > self.DENSE_PAIRS:
             # one leaf, no balancing: the fastest tree to build for one query round
             self.tree = cKDTree(locations, leafsize=64, balanced_tree=False, compact_nodes=False)
-        else:
-            self.squared = np.einsum("ij,ij->i", locations, locations)
 
     def nearest(self, predicted: np.ndarray, bound: float, taken: np.ndarray | None = None):
         """(distance, index) of the nearest location not ``taken`` to each of ``predicted (Q, 3)``.
@@ -330,8 +341,7 @@ class FrameLocations:
         """
         n_locations = len(self.locations)
         if self.tree is None:
-            squared = (np.einsum("ij,ij->i", predicted, predicted)[:, None] + self.squared[None, :]
-                       - 2.0 * predicted @ self.locations.T)
+            squared = cdist(predicted, self.locations, "sqeuclidean")
             if taken is not None:
                 squared[:, taken] = np.inf
             nearest = np.argmin(squared, axis=1)
@@ -370,7 +380,15 @@ def _match_nearest(frame: FrameLocations, predicted: np.ndarray, radius: np.ndar
     distance, nearest = frame.nearest(predicted, float(radius.max()), taken)
     ok = distance <= radius
     trace_index = np.nonzero(ok)[0] if candidates is None else candidates[ok]
-    point_index, distance = nearest[ok], distance[ok]
+    return _settle_claims(frame, trace_index, nearest[ok], distance[ok], predicted[ok], radius[ok], taken, resolve)
+
+
+def _settle_claims(frame: FrameLocations, trace_index: np.ndarray, point_index: np.ndarray, distance: np.ndarray,
+                   predicted: np.ndarray, radius: np.ndarray, taken: np.ndarray | None, resolve: bool):
+    """Fig. 3.3's conflict rule on claims ``trace_index -> point_index`` (C,) at ``distance`` from ``predicted (C, 3)``.
+
+    See :func:`_match_nearest`; returns the (trace indices, location indices) that stand.
+    """
     claims = np.bincount(point_index, minlength=1)
     if claims.max(initial=0) <= 1:
         return trace_index, point_index  # no location claimed twice (the usual frame)
@@ -383,9 +401,9 @@ def _match_nearest(frame: FrameLocations, predicted: np.ndarray, radius: np.ndar
     if taken is not None:
         alone |= taken
     rivals = trace_index[shared]
-    rival_radius = radius[ok][shared]
-    cost = np.linalg.norm(frame.locations[None, :, :] - (predicted[ok][shared])[:, None, :], axis=2)
-    allowed = (cost <= rival_radius[:, None]) & ~alone[None, :]
+    offset = frame.locations[None, :, :] - predicted[shared][:, None, :]
+    cost = np.sqrt(np.einsum("ijk,ijk->ij", offset, offset))
+    allowed = (cost <= radius[shared][:, None]) & ~alone[None, :]
     # a disallowed pair costs more than any set of allowed ones, so it is chosen only when forced (and then dropped)
     rows, cols = linear_sum_assignment(np.where(allowed, cost, 1.0 + cost[allowed].sum()))
     good = allowed[rows, cols]
@@ -441,34 +459,105 @@ def _drop_unanchored(point_of: np.ndarray, is_lost: np.ndarray, pairs: np.ndarra
 
     Its prediction has drifted, so a location near it is as likely another
     lost marker; a found neighbour (checked by the stretch gate) anchors it.
+    A trace on no rope (an actor's) has no anchor and stays lost: measured on
+    the jump rope (seeds 1-3), letting actor traces re-acquire raised their
+    coverage from 75-88 % to 94-97 % but their accuracy fell to 98.5 % on one seed.
     """
     candidates = is_lost & (point_of >= 0)
     if not candidates.any():
         return
     found = point_of >= 0
-    anchors = np.zeros(len(point_of), dtype=np.int64)
-    np.add.at(anchors, pairs[:, 0], found[pairs[:, 1]])
-    np.add.at(anchors, pairs[:, 1], found[pairs[:, 0]])
+    anchors = (np.bincount(pairs[:, 0], found[pairs[:, 1]], minlength=len(point_of))
+               + np.bincount(pairs[:, 1], found[pairs[:, 0]], minlength=len(point_of)))
     point_of[candidates & (anchors == 0)] = -1
+
+
+# parameters the variants of one lockstep pass may differ in; the loop shares all the others
+VARIANT_FIELDS = ("order", "assignment")
+
+
+def _check_variants(variants: Sequence[TrackParams]) -> None:
+    require(len(variants) >= 1, ParameterError, "tracking needs at least one parameter set")
+    shared = [replace(v, **{name: getattr(variants[0], name) for name in VARIANT_FIELDS}) for v in variants]
+    require(all(v == shared[0] for v in shared), ParameterError,
+            f"trackers run together may differ only in {' and '.join(VARIANT_FIELDS)}")
+
+
+def _match_variants(frame: FrameLocations, predicted: np.ndarray, radius: np.ndarray, rules: tuple[str, ...],
+                    n_traces: int) -> tuple[np.ndarray, np.ndarray]:
+    """Fig. 3.3 for ``len(rules)`` variants' stacked traces at once: (trace indices, location indices).
+
+    Trace ``v * n_traces + j`` is trace ``j`` of variant ``v``; each variant
+    may take a location once. One nearest-location search serves every
+    variant; where two traces of a variant claim one location, that
+    variant's rule settles it (:func:`_settle_claims`); the optimal rule
+    runs on its own (:func:`_match_optimal`).
+    """
+    distance, nearest = frame.nearest(predicted, float(radius.max()))
+    ok = distance <= radius
+    trace_index, point_index, distance = np.nonzero(ok)[0], nearest[ok], distance[ok]
+    variant = trace_index // n_traces
+    key = variant * len(frame.locations) + point_index
+    shared = np.bincount(key)[key] > 1
+    own_rule = [v for v, rule in enumerate(rules) if rule == "optimal" or (rule == "conflicts" and shared[variant == v].any())]
+    if not (shared.any() or own_rule):
+        return trace_index, point_index
+    by_own_rule = np.zeros(len(rules), dtype=bool)
+    by_own_rule[own_rule] = True
+    by_own_rule = by_own_rule[variant]
+    # the nearest rule of Fig. 3.3, for every variant at once: of the traces sharing a location, the closest keeps it
+    contested = np.nonzero(shared & ~by_own_rule)[0]
+    by_claim = contested[np.lexsort((distance[contested], key[contested]))]
+    first = np.ones(len(by_claim), dtype=bool)
+    first[1:] = key[by_claim[1:]] != key[by_claim[:-1]]
+    keep = ~shared & ~by_own_rule
+    keep[by_claim[first]] = True
+    traces, points = [trace_index[keep]], [point_index[keep]]
+    for v in own_rule:
+        if rules[v] == "optimal":
+            t, q = _match_optimal(frame, predicted, radius, np.arange(v * n_traces, (v + 1) * n_traces))
+        else:
+            mine = variant == v
+            t = trace_index[mine]
+            t, q = _settle_claims(frame, t, point_index[mine], distance[mine], predicted[t], radius[t], None, resolve=True)
+        traces.append(t)
+        points.append(q)
+    return np.concatenate(traces), np.concatenate(points)
+
+
+def _match_one(rule: str, frame: FrameLocations, predicted: np.ndarray, radius: np.ndarray, candidates: np.ndarray,
+               taken: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The ``candidates``' matches by one variant's assignment ``rule``, skipping ``taken`` locations."""
+    if rule == "optimal":
+        return _match_optimal(frame, predicted, radius, candidates, taken)
+    return _match_nearest(frame, predicted, radius, candidates, taken, resolve=rule == "conflicts")
 
 
 def track_from_prefix(
     frames: UnlabeledFrames,
-    params: TrackParams,
+    variants: Sequence[TrackParams],
     initial_source: np.ndarray,
     initial_means: np.ndarray,
     *,
     temporary: TemporaryMarkerModel | None = None,
     segments: tuple[np.ndarray, np.ndarray] | None = None,
     progress: Callable[[int], None] | None = None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+) -> list[tuple[np.ndarray, np.ndarray | None, np.ndarray | None]]:
     """Label every frame after the prefix by forward-differencing prediction (second round, 3.4.1).
+
+    Several trackers that differ only in prediction order and conflict rule
+    (:meth:`TrackParams.consensus_variants`) run in lockstep: their traces
+    are stacked side by side and every frame is predicted, searched and
+    gated for all of them at once, each keeping its own state and its own
+    claims on the frame's locations. The result of each is the same as
+    tracking with it alone; the per-frame cost is shared.
 
     Parameters
     ----------
     frames : UnlabeledFrames
         The capture, in processing order.
-    params : TrackParams
+    variants : sequence of TrackParams
+        The trackers; they may differ only in :data:`VARIANT_FIELDS`.
     initial_source : (n_prefix, M) int64
         Prefix labeling from the first round (-1 for a gap).
     initial_means : (M, 3) float64
@@ -479,74 +568,81 @@ def track_from_prefix(
         locations as temporary markers if it says so (3.4.5).
     segments : ((S, 2) int, (S,) float), optional
         Rope segments as trace-column pairs and their rest lengths, metres;
-        a match that would stretch one beyond ``1 + params.stretch_gate`` times
+        a match that would stretch one beyond ``1 + stretch_gate`` times
         its rest length (eq. 3.4) is refused.
     progress : callable, optional
         Called with the number of frames done since the last call.
 
     Returns
     -------
-    source : (F, M) int64
-        Index into ``frames.positions`` of every measured sample, -1 elsewhere.
-    temporary_positions : (F, M, 3) float64
-        Temporary markers (3.4.5), NaN elsewhere.
-    is_temporary : (F, M) bool
+    list of (source, temporary_positions, is_temporary), one per variant
+        ``source (F, M) int64``: index into ``frames.positions`` of every
+        measured sample, -1 elsewhere; ``temporary_positions (F, M, 3)``
+        temporary markers (3.4.5), NaN elsewhere, and ``is_temporary (F, M)``
+        bool, both None unless ``temporary`` emits them.
     """
+    _check_variants(variants)
+    params = variants[0]
     n_prefix, n_traces = initial_source.shape
-    n_frames = frames.n_frames
-    order = params.order
-    source = np.full((n_frames, n_traces), -1, dtype=np.int64)
-    source[:n_prefix] = initial_source
-    temporary_positions = np.full((n_frames, n_traces, 3), np.nan)
-    is_temporary = np.zeros((n_frames, n_traces), dtype=bool)
+    n_variants, n_frames = len(variants), frames.n_frames
+    n_all = n_variants * n_traces
+    order_of = np.repeat([v.order for v in variants], n_traces)  # (V M,) each stacked trace's order s
+    max_order = int(order_of.max())
+    rules = tuple(v.assignment for v in variants)
+    source = np.full((n_frames, n_all), -1, dtype=np.int64)
+    source[:n_prefix] = np.tile(initial_source, n_variants)
+    emit = temporary is not None and temporary.emit_temporary
+    temporary_positions = np.full((n_frames, n_all, 3), np.nan) if emit else None
+    is_temporary = np.zeros((n_frames, n_all), dtype=bool) if emit else None
     # Seed the history with the prefix's last samples; the prefix is stationary, so its mean fills gaps.
-    history = np.empty((order, n_traces, 3))
-    for w in range(1, order + 1):
+    history = np.empty((max_order, n_all, 3))
+    for w in range(1, max_order + 1):
         row = initial_source[max(n_prefix - w, 0)]
-        history[w - 1] = np.where((row >= 0)[:, None], frames.positions[np.maximum(row, 0)], initial_means)
-    state = _TrackState(history=history, n_history=np.full(n_traces, order), gap_length=np.zeros(n_traces, np.int64),
-                        n_temporary=np.zeros(n_traces, np.int64),
-                        residual=np.zeros((order, n_traces)) if params.adaptive_order else None)
-    table = weight_table(order)
-    match = {"nearest": _match_nearest, "optimal": _match_optimal,
-             "conflicts": functools.partial(_match_nearest, resolve=True)}[params.assignment]
-    enabled = temporary.enabled if temporary is not None else np.zeros(n_traces, dtype=bool)
+        history[w - 1] = np.tile(np.where((row >= 0)[:, None], frames.positions[np.maximum(row, 0)], initial_means),
+                                 (n_variants, 1))
+    state = _TrackState(history=history, n_history=order_of.copy(), gap_length=np.zeros(n_all, np.int64),
+                        n_temporary=np.zeros(n_all, np.int64),
+                        residual=np.zeros((max_order, n_all)) if params.adaptive_order else None)
+    table = weight_table(max_order)
+    if temporary is not None:
+        temporary = temporary.repeated(n_variants)
+    enabled = temporary.enabled if temporary is not None else np.zeros(n_all, dtype=bool)
     gate = None
     if segments is not None and len(segments[0]) and params.stretch_gate > 0:
-        gate = (segments[0], ((1.0 + params.stretch_gate) * segments[1]) ** 2)  # squared, compared with squared lengths
+        # squared limits, compared with squared lengths; the pairs repeat in every variant's block
+        pairs = np.concatenate([segments[0] + v * n_traces for v in range(n_variants)])
+        gate = (pairs, np.tile(((1.0 + params.stretch_gate) * segments[1]) ** 2, n_variants))
     offsets, positions = frames.frame_offsets, frames.positions
     step = max(1, (n_frames - n_prefix) // 100)
-    full_weights = table[order]
-    base_radius = np.full(n_traces, params.search_radius)
+    base_radius = np.full(n_all, params.search_radius)
     growth = params.search_radius * params.gap_radius_growth
     for i in range(n_prefix, n_frames):
         lo, hi = offsets[i], offsets[i + 1]
         locations = positions[lo:hi]
         gap_length = state.gap_length
+        in_gap = gap_length > 0
         if state.residual is not None:
             candidates, predicted = _predict_adaptive(state, table, params.max_coast_frames)
-            radius = base_radius + growth * np.minimum(gap_length, params.max_coast_frames)
-        elif gap_length.any() or (state.n_history < order).any():
-            orders = np.minimum(state.n_history, order)
-            coasting = gap_length > 0
-            orders[coasting] = np.minimum(orders[coasting], COAST_ORDER)
-            orders[gap_length > params.max_coast_frames] = 1
-            predicted = predict_positions(state.history, orders, table)
-            radius = base_radius + growth * np.minimum(gap_length, params.max_coast_frames)
-        else:  # every trace found last frame: full order, plain neighbourhood
-            predicted = np.tensordot(full_weights, state.history, axes=1)
-            radius = base_radius
-        point_of = np.full(n_traces, -1, dtype=np.int64)  # this frame's location of each trace
+        else:
+            orders = np.minimum(state.n_history, order_of)
+            if in_gap.any():
+                orders[in_gap] = np.minimum(orders[in_gap], COAST_ORDER)
+                orders[gap_length > params.max_coast_frames] = 1
+            # eq. 3.1-3.2 per trace; the history is always finite here and every order >= 1
+            predicted = np.einsum("ms,smk->mk", table[orders], state.history)
+        # the prediction drifts while a trace coasts through a gap: its neighbourhood grows
+        radius = base_radius + growth * np.minimum(gap_length, params.max_coast_frames) if in_gap.any() else base_radius
+        point_of = np.full(n_all, -1, dtype=np.int64)  # this frame's location of each trace
         frame = None
         if hi > lo:
-            frame = FrameLocations(locations, n_traces)
-            trace_index, point_index = match(frame, predicted, radius)
+            frame = FrameLocations(locations, n_all)
+            trace_index, point_index = _match_variants(frame, predicted, radius, rules, n_traces)
             point_of[trace_index] = point_index
             if gate is not None:
                 _drop_stretched(point_of, locations, predicted, *gate)
                 _drop_unanchored(point_of, gap_length > params.max_coast_frames, gate[0])
         matched = point_of >= 0
-        current = np.full((n_traces, 3), np.nan)
+        current = np.full((n_all, 3), np.nan)
         current[matched] = locations[point_of[matched]]
         next_history = predicted
         need = enabled & ~matched
@@ -567,17 +663,22 @@ def track_from_prefix(
                 moved = np.einsum("ij,ij->i", blend - predicted[rows], blend - predicted[rows]) > (0.25 * radius[rows]) ** 2
                 retry = rows[moved]
                 if frame is not None and len(retry):
-                    taken = np.zeros(hi - lo, dtype=bool)
-                    taken[point_of[matched]] = True
-                    trace_index, point_index = match(frame, next_history, radius, retry, taken)
-                    point_of[trace_index] = point_index
+                    found_by = []
+                    for v in np.unique(retry // n_traces):
+                        block = slice(v * n_traces, (v + 1) * n_traces)
+                        taken = np.zeros(hi - lo, dtype=bool)
+                        taken[point_of[block][matched[block]]] = True
+                        trace_index, point_index = _match_one(rules[v], frame, next_history, radius,
+                                                              retry[retry // n_traces == v], taken)
+                        point_of[trace_index] = point_index
+                        found_by.append(trace_index)
                     if gate is not None:
-                        _drop_stretched(point_of, locations, next_history, *gate, only=trace_index)
+                        _drop_stretched(point_of, locations, next_history, *gate, only=np.concatenate(found_by))
                         _drop_unanchored(point_of, gap_length > params.max_coast_frames, gate[0])
                     found = retry[point_of[retry] >= 0]
                     matched[found] = True
                     current[found] = locations[point_of[found]]
-            if temporary.emit_temporary:
+            if emit:
                 still = need & ~matched
                 temporary_positions[i, still] = next_history[still]
                 is_temporary[i, still] = True
@@ -592,11 +693,13 @@ def track_from_prefix(
         state.history[0, matched] = current[matched]
         # a trace found again after a gap restarts its differences: the predicted samples
         # in its history would give it a false velocity
-        state.n_history = np.where(matched & (gap_length > 0), 1, np.minimum(state.n_history + 1, order))
+        state.n_history = np.where(matched & in_gap, 1, np.minimum(state.n_history + 1, order_of))
         state.gap_length = np.where(matched, 0, gap_length + 1)
         if progress is not None and (i - n_prefix) % step == step - 1:
             progress(step)
-    return source, temporary_positions, is_temporary
+    blocks = [slice(v * n_traces, (v + 1) * n_traces) for v in range(n_variants)]
+    return [(source[:, b], None if not emit else temporary_positions[:, b], None if not emit else is_temporary[:, b])
+            for b in blocks]
 
 
 def assemble_result(
@@ -730,7 +833,8 @@ def start_tracking(
     check_trackable(frames)
     work, permutation = reverse_frames(frames) if reverse else (frames, None)
     n_prefix = params.stationary_frame_count(frames.rate, frames.n_frames)
-    clusters = cluster_stationary_prefix(work, n_prefix, np.asarray(params.gamma), params.min_points_for(n_prefix))
+    clusters = cluster_stationary_prefix(work, n_prefix, np.asarray(params.gamma), params.min_points_for(n_prefix),
+                                         params.duplicate_distance)
     return work, permutation, n_prefix, clusters
 
 
@@ -740,6 +844,7 @@ def track_markers(
     *,
     reverse: bool = False,
     structure: RopeStructure | None = None,
+    consensus: bool = False,
     progress: Callable[[int], None] | None = None,
 ) -> TrackResult:
     """Label an unlabeled capture into marker traces (3.4.1: both rounds of clustering).
@@ -756,6 +861,10 @@ def track_markers(
     structure : RopeStructure, optional
         Ropes over the prefix traces (as numbered by a previous run on the same
         input): bridges gaps (eq. 3.10) and refuses stretching matches (eq. 3.4).
+    consensus : bool
+        Track with each of ``params.consensus_variants()`` (in one lockstep
+        pass) and keep the samples they all agree on (:func:`agree_sources`);
+        the locations they contradict each other on are the result's ``disputed``.
     progress : callable, optional
         Called with the number of frames processed since the last call.
 
@@ -778,10 +887,16 @@ def track_markers(
             bridge = StructuralEstimate(structure, clusters.n_traces)
     if progress is not None:
         progress(n_prefix)
-    source, _, _ = track_from_prefix(work, params, clusters.source, clusters.means, temporary=bridge,
-                                     segments=segments, progress=progress)
-    result = assemble_result(work, source, n_prefix)
-    return in_forward_time(result, permutation, frames) if reverse else result
+    variants = params.consensus_variants() if consensus else (params,)
+    runs = track_from_prefix(work, variants, clusters.source, clusters.means, temporary=bridge,
+                             segments=segments, progress=progress)
+    source, disputed = runs[0][0], np.zeros(0, dtype=np.int64)
+    if len(runs) > 1:
+        source, disputed = agree_sources(np.stack([run[0] for run in runs]), work.n_points)
+    result = replace(assemble_result(work, source, n_prefix), disputed=disputed)
+    if not reverse:
+        return result
+    return replace(in_forward_time(result, permutation, frames), disputed=np.sort(permutation[disputed]))
 
 
 @dataclass(frozen=True)
