@@ -50,3 +50,25 @@ def test_curves_render_and_empty_stage_is_an_error(run_cli, tmp_path):
     assert not (tmp_path / "e.png").exists()
     code, _, err = run_cli("preview", tmp_path / "missing.usd", "-o", tmp_path / "x.png")
     assert code == 2 and "no such file" in err
+
+
+def test_wind_field_is_drawn_as_arrows_scaled_over_the_session(tmp_path):
+    from nrusd.usd import open_stage, write_wind_layer
+    from nrusd.usd.geometry import stage_geometry
+    from nrusd.wind.grid import WindField
+
+    velocity = np.zeros((3, 2, 3, 4, 3))
+    velocity[1, ..., 0] = 2.0  # a calm frame, a 2 m/s frame and a 4 m/s frame along +x
+    velocity[2, ..., 0] = 4.0
+    field = WindField(origin=np.array([0.0, 1.0, 0.0]), spacing=np.full(3, 0.5), velocity=velocity,
+                      tke=np.zeros(velocity.shape[:-1]), rate=100.0)
+    path = write_wind_layer(tmp_path / "wind.usda", field, LayerProvenance("test"))
+    stage = open_stage(path)
+    for frame, length in ((1, 0.2), (2, 0.4)):  # the session's fastest arrow is 0.8 of the 0.5 m cell
+        vertices, counts, _ = stage_geometry(stage, frame).polylines[0]
+        assert len(counts) == 2 * 3 * 4 and (counts == 2).all()
+        arrows = vertices[1::2] - vertices[0::2]
+        np.testing.assert_allclose(arrows, np.tile([length, 0.0, 0.0], (len(counts), 1)), atol=1e-6)
+    corners = vertices[0::2]
+    np.testing.assert_allclose(corners.min(axis=0), [0.0, 1.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(corners.max(axis=0), [0.5, 2.0, 1.5], atol=1e-6)

@@ -3,11 +3,20 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_repair_stretch import make_swinging_ropes
 
 from nrusd.capture.model import LabeledTraces, Provenance, UnlabeledFrames
-from nrusd.usd import (LayerProvenance, TRACES_PATH, UNUSED_PATH, check_file, open_stage, read_markers,
-                       read_per_trace, read_traces, write_traces_layer)
-from test_repair_stretch import make_swinging_ropes
+from nrusd.usd import (
+    TRACES_PATH,
+    UNUSED_PATH,
+    LayerProvenance,
+    check_file,
+    open_stage,
+    read_markers,
+    read_per_trace,
+    read_traces,
+    write_traces_layer,
+)
 
 
 @pytest.fixture
@@ -95,7 +104,11 @@ def test_bad_parameter_exits_2_before_reading(run_cli, traces_layer, tmp_path):
 
 def test_rope_structure_round_trips_through_per_trace_arrays():
     from nrusd.errors import ParameterError
-    from nrusd.rope.structure import RopeStructure, structure_from_per_trace, structure_to_per_trace
+    from nrusd.rope.structure import (
+        RopeStructure,
+        structure_from_per_trace,
+        structure_to_per_trace,
+    )
 
     structure = RopeStructure((np.array([4, 0, 2]), np.array([1, 3])), (np.array([0.1, 0.2]), np.array([0.3])))
     per_trace = structure_to_per_trace(structure, 6)

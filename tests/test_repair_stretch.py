@@ -6,7 +6,13 @@ import pytest
 
 from nrusd.capture.model import CaptureMeta, LabeledTraces
 from nrusd.errors import ParameterError
-from nrusd.repair.stretch import check_alpha, is_stretched, segment_lengths, segments_of_traces, stretch_ratios
+from nrusd.repair.stretch import (
+    check_alpha,
+    is_stretched,
+    segment_lengths,
+    segments_of_traces,
+    stretch_ratios,
+)
 from nrusd.rope.structure import RopeStructure
 
 

@@ -44,14 +44,21 @@ def demo_steps(out: Path) -> list[tuple[str, list[str]]]:
          ["grow", o("tree_tips.usd"), "-o", o("tree.usd"), "--method", "particle-flow"]),
         ("grow an L-system tree fitted to the same crown (ch. 5)",
          ["grow", o("tree_tips.usd"), "-o", o("tree_lsystem.usd"), "--method", "lsystem"]),
+        ("estimate the wind from the branch capture's sway, with k-epsilon turbulence (ch. 6, eq. 6.1-6.8)",
+         ["wind", o("tree_branches_traces.usd"), "-o", o("wind.usd")]),
+        ("replay that wind on the particle-flow tree, with sheltering (6.3.3)",
+         ["animate", o("tree.usd"), "--wind", o("wind.usd"), "-o", o("tree_animated.usd")]),
         ("picture the ropes", ["preview", o("ropes.usd"), "-o", o("ropes.png"), "--frames", "100", "250", "400", "550"]),
         ("picture the skeleton", ["preview", o("skeleton.usd"), "-o", o("skeleton.png")]),
         ("picture the trees", ["preview", o("tree.usd"), "-o", o("tree.png")]),
         ("picture the L-system tree", ["preview", o("tree_lsystem.usd"), "-o", o("tree_lsystem.png")]),
+        ("picture the wind field", ["preview", o("wind.usd"), "-o", o("wind.png"), "--frames", "100", "550"]),
+        ("picture the animated tree",
+         ["preview", o("tree_animated.usd"), "-o", o("tree_animated.png"), "--frames", "0", "200", "400", "599"]),
     ]
 
 
-QUIET_COMMANDS = ("ingest", "track", "rope", "grow")  # their progress bars would clutter the log
+QUIET_COMMANDS = ("ingest", "track", "rope", "grow", "wind", "animate")  # their progress bars would clutter the log
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -33,6 +33,14 @@ from nrusd.usd.points import (  # noqa: E402
     read_per_trace,
     read_traces,
 )
+from nrusd.usd.wind import (  # noqa: E402
+    ANIMATION_PATH,
+    WIND_PATH,
+    read_tree_structure,
+    read_wind_layer,
+    write_animation_layer,
+    write_wind_layer,
+)
 
 __all__ = [
     "CAPTURE_PATH",
@@ -60,4 +68,10 @@ __all__ = [
     "read_per_trace",
     "read_traces",
     "save_stage",
+    "ANIMATION_PATH",
+    "WIND_PATH",
+    "read_tree_structure",
+    "read_wind_layer",
+    "write_animation_layer",
+    "write_wind_layer",
 ]

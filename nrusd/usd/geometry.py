@@ -1,8 +1,8 @@
 """Composed stage geometry at one time code, as plain numpy arrays, for previews.
 
-Points, curves (as polylines through their vertices), meshes and
-point-instanced prototypes, all in world space. Skinned meshes are shown in
-their rest pose. Nothing here renders: :mod:`nrusd.deliver.preview` does.
+Points, curves (as polylines through their vertices), meshes,
+point-instanced prototypes and wind fields (an arrow per cell, as
+polylines), all in world space. Skinned meshes are shown in their rest pose. Nothing here renders: :mod:`nrusd.deliver.preview` does.
 """
 from __future__ import annotations
 
@@ -88,12 +88,38 @@ def stage_geometry(stage: Usd.Stage, time_code: float | None = None) -> StageGeo
                 width = float(np.mean(widths)) if widths is not None and len(widths) else 0.005
                 geometry.polylines.append((_to_world(np.asarray(points, np.float64), world),
                                            np.asarray(counts, np.int64), width))
+        elif prim.GetTypeName() == "NrWindField":
+            _add_wind_arrows(prim, time, world, geometry)
         elif prim.IsA(UsdGeom.Mesh):
             arrays = _mesh_arrays(UsdGeom.Mesh(prim), time)
             if arrays is not None:
                 points, counts, indices = arrays
                 geometry.meshes.append((_to_world(points, world), counts, indices, _colour(prim, time, (0.6, 0.6, 0.6))))
     return geometry
+
+
+def _add_wind_arrows(prim: Usd.Prim, time: Usd.TimeCode, world: Gf.Matrix4d, geometry: StageGeometry) -> None:
+    """One arrow per cell of an NrWindField: from the cell centre along ``vel``; the session's fastest is 0.8 cells long."""
+    velocity = prim.GetAttribute("vel").Get(time)
+    dimensions, origin, spacing = (prim.GetAttribute(name).Get() for name in ("dimensions", "origin", "spacing"))
+    if velocity is None or dimensions is None or origin is None or spacing is None or not len(velocity):
+        return
+    nx, ny, nz = (int(n) for n in dimensions)
+    velocity, spacing = np.asarray(velocity, np.float64), np.asarray(spacing, np.float64)
+    if len(velocity) != nx * ny * nz:
+        return  # nrusd check reports the mismatch
+    k, j, i = np.meshgrid(np.arange(nz), np.arange(ny), np.arange(nx), indexing="ij")  # x fastest, as the cells
+    centres = np.asarray(origin, np.float64) + np.column_stack([i.ravel(), j.ravel(), k.ravel()]) * spacing
+    # one scale for the whole session, so calm frames look calm: the fastest cell of up to 50 sampled frames
+    samples = prim.GetAttribute("vel").GetTimeSamples()
+    chosen = samples[:: max(1, len(samples) // 50)] if samples else []
+    fastest = max([float(np.linalg.norm(velocity, axis=1).max())]
+                  + [float(np.linalg.norm(np.asarray(prim.GetAttribute("vel").Get(t), np.float64), axis=1).max())
+                     for t in chosen])
+    scale = 0.8 * float(spacing.min()) / fastest if fastest > 0 else 0.0
+    tips = centres + velocity * scale
+    vertices = np.stack([centres, tips], axis=1).reshape(-1, 3)
+    geometry.polylines.append((_to_world(vertices, world), np.full(len(centres), 2, np.int64), 0.05 * float(spacing.min())))
 
 
 def _add_instances(instancer: UsdGeom.PointInstancer, time: Usd.TimeCode, world: Gf.Matrix4d,
