@@ -74,3 +74,25 @@ def test_segments_of_traces_lists_one_or_two_segments():
 def test_bad_alpha_is_a_parameter_error(alpha):
     with pytest.raises(ParameterError, match="alpha"):
         check_alpha(alpha)
+
+
+def test_limit_stretch_pulls_only_movable_samples_inside_every_limit():
+    from nrusd.repair.stretch import limit_stretch, stretch_ratios
+
+    structure = RopeStructure(ropes=(np.arange(4),), rest_lengths=(np.full(3, 0.1),))
+    calm = np.array([[0.0, 0.0, 0.0], [0.1, 0, 0], [0.2, 0, 0], [0.3, 0, 0]])
+    flung = calm.copy()
+    flung[1:3] += [0.0, 0.5, 0.2]  # the two middle markers synthesized far off; the ends measured 0.3 m apart
+    torn = calm.copy()
+    torn[3] = [0.5, 0, 0]  # a measured stretch of the last segment: the data's, not ours to hide
+    positions = np.stack([calm, flung, torn])
+    movable = np.zeros((3, 4), dtype=bool)
+    movable[:2, 1:3] = True
+    movable[2, 1] = True  # the torn segment's ends are both measured
+    before = positions.copy()
+    limit_stretch(positions, movable, structure, 0.12)
+    ratios = stretch_ratios(positions, structure)
+    assert (ratios[:2] <= 1.12).all()
+    np.testing.assert_array_equal(positions[0], before[0])  # nothing stretched: untouched
+    np.testing.assert_array_equal(positions[~movable], before[~movable])  # fixed samples never move
+    assert ratios[2, 2] > 1.12 and (ratios[2, :2] <= 1.12).all()

@@ -56,7 +56,7 @@ from threadpoolctl import threadpool_limits
 
 from nrusd.capture.model import LabeledTraces, Provenance
 from nrusd.errors import ParameterError, require
-from nrusd.repair.stretch import check_alpha, segments_of_traces
+from nrusd.repair.stretch import check_alpha, limit_stretch, segments_of_traces
 from nrusd.rope.structure import RopeStructure
 
 METHODS = ("constrained", "midpoint")
@@ -456,9 +456,9 @@ class _GapFiller:
             self.fill_extrapolated(gap)
         else:
             return
-        self.limit_stretch(gap)
+        self.limit_gap_stretch(gap)
 
-    def limit_stretch(self, gap: Gap) -> None:
+    def limit_gap_stretch(self, gap: Gap) -> None:
         """Pull filled samples back towards their rope neighbours where they would stretch a segment (eq. 3.4)."""
         rows = slice(gap.start, gap.stop)
         # two segments per marker: alternating projections settle both where both limits can hold; where
@@ -469,7 +469,8 @@ class _GapFiller:
                 other = self.pairs[s, 1] if self.pairs[s, 0] == gap.column else self.pairs[s, 0]
                 offset = self.positions[rows, gap.column] - self.positions[rows, other]
                 length = np.linalg.norm(offset, axis=-1)
-                limit = (1.0 + self.params.max_stretch) * self.rest[s]
+                # a hair inside the limit: pulled back exactly onto it, rounding would leave it just beyond
+                limit = (1.0 + self.params.max_stretch) * self.rest[s] * (1.0 - 1e-9)
                 too_long = np.nan_to_num(length, nan=0.0) > limit
                 if too_long.any():
                     changed = True
@@ -555,7 +556,7 @@ class _GapFiller:
                     self.fill_midpoint(gap)
                 else:
                     self.write(slice(gap.start, gap.stop), gap.column, estimate, Provenance.MIDPOINT)
-                self.limit_stretch(gap)
+                self.limit_gap_stretch(gap)
             return
         members = [[gap, *probes] for gap, probes in zip(gaps, self.probe_gaps(gaps))]
         columns = np.array([m.column for group in members for m in group])
@@ -578,7 +579,7 @@ class _GapFiller:
                 weights = (max(mean_errors.min(), 1e-12) / mean_errors) ** 4
                 blended = sum(weight / weights.sum() * found[names[e]][first] for e, weight in zip(have, weights))
             self.write(slice(gap.start, gap.stop), gap.column, blended, Provenance.MIDPOINT)
-            self.limit_stretch(gap)
+            self.limit_gap_stretch(gap)
             first += len(group)
 
     def probe_gaps(self, gaps: list[Gap]) -> list[list[Gap]]:
@@ -938,4 +939,7 @@ def fill_gaps(traces: LabeledTraces, structure: RopeStructure, params: GapParams
     # thousands of tiny factorisations: BLAS threads only add overhead (3x slower on a shared 2-core machine)
     with threadpool_limits(limits=1, user_api="blas"):
         filler.fill_all(order_gaps(find_gaps(traces.present), traces.positions))
+    # each gap was held to its neighbours as they were when it was filled; a neighbour filled later
+    # (two markers lost together, at a rope's end) may still leave their segment stretched
+    limit_stretch(filler.positions, filler.present & ~traces.present, structure, params.max_stretch)
     return traces.replace(positions=filler.positions, provenance=filler.provenance)

@@ -82,3 +82,55 @@ def segments_of_traces(structure: RopeStructure, n_markers: int) -> list[np.ndar
         incident[a].append(index)
         incident[b].append(index)
     return [np.asarray(s, dtype=np.int64) for s in incident]
+
+
+def limit_stretch(positions: np.ndarray, movable: np.ndarray, structure: RopeStructure, max_stretch: float,
+                  max_sweeps: int = 200) -> None:
+    """Pull ``movable`` samples in so no rope segment is longer than ``(1 + max_stretch)`` x rest (eq. 3.4), in place.
+
+    Each stretched segment is projected back onto its limit, sweep after
+    sweep over all segments (Gauss-Seidel, as position-based dynamics
+    enforces lengths), only in the frames where one is stretched: the
+    correction is shared between two movable ends and taken whole by the one
+    movable end otherwise; a segment whose ends are both fixed keeps its
+    length (a measured stretch is the data's). Each limit is a convex set, so
+    the sweeps settle wherever the fixed samples leave room.
+
+    Parameters
+    ----------
+    positions : (F, M, 3) float
+        Metres, NaN for a gap; changed in place.
+    movable : (F, M) bool
+        Samples that may move (synthesized ones); the others stay where they are.
+    structure : RopeStructure
+    max_stretch : float
+        Eq. 3.4 alpha.
+    max_sweeps : int
+        Most sweeps over the segments.
+    """
+    check_alpha(max_stretch, "max_stretch")
+    pairs, rest = structure.segments()
+    if not len(pairs):
+        return
+    # a hair inside the limit: a sample pulled exactly onto it could round to just beyond
+    limit = (1.0 + max_stretch) * rest * (1.0 - 1e-9)
+    frames = np.nonzero((np.nan_to_num(segment_lengths(positions, pairs), nan=0.0) > limit).any(axis=1))[0]
+    if not len(frames):
+        return
+    points, weights = positions[frames], movable[frames].astype(np.float64)
+    for _ in range(max_sweeps):
+        changed = False
+        for (a, b), most in zip(pairs, limit):
+            offset = points[:, a] - points[:, b]
+            length = np.linalg.norm(offset, axis=-1)
+            total = weights[:, a] + weights[:, b]
+            over = (np.nan_to_num(length, nan=0.0) > most) & (total > 0)
+            if not over.any():
+                continue
+            changed = True
+            excess = ((length[over] - most) / (length[over] * total[over]))[:, None] * offset[over]
+            points[over, a] -= weights[over, a, None] * excess
+            points[over, b] += weights[over, b, None] * excess
+        if not changed:
+            break
+    positions[frames] = points
