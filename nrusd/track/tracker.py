@@ -507,11 +507,8 @@ def _match_variants(frame: FrameLocations, predicted: np.ndarray, radius: np.nda
     by_own_rule = by_own_rule[variant]
     # the nearest rule of Fig. 3.3, for every variant at once: of the traces sharing a location, the closest keeps it
     contested = np.nonzero(shared & ~by_own_rule)[0]
-    by_claim = contested[np.lexsort((distance[contested], key[contested]))]
-    first = np.ones(len(by_claim), dtype=bool)
-    first[1:] = key[by_claim[1:]] != key[by_claim[:-1]]
     keep = ~shared & ~by_own_rule
-    keep[by_claim[first]] = True
+    keep[contested[keep_closest(key[contested], distance[contested])]] = True
     traces, points = [trace_index[keep]], [point_index[keep]]
     for v in own_rule:
         if rules[v] == "optimal":
@@ -642,8 +639,7 @@ def track_from_prefix(
                 _drop_stretched(point_of, locations, predicted, *gate)
                 _drop_unanchored(point_of, gap_length > params.max_coast_frames, gate[0])
         matched = point_of >= 0
-        current = np.full((n_all, 3), np.nan)
-        current[matched] = locations[point_of[matched]]
+        current = np.where(matched[:, None], locations[point_of], np.nan) if frame is not None else np.full((n_all, 3), np.nan)
         next_history = predicted
         need = enabled & ~matched
         if need.any():
@@ -684,13 +680,12 @@ def track_from_prefix(
                 is_temporary[i, still] = True
         if temporary is not None:
             temporary.observe(current, matched)
-        source[i, matched] = lo + point_of[matched]
+        source[i] = np.where(matched, lo + point_of, -1)
         if state.residual is not None:
             _update_residuals(state, candidates, current, matched, params.order_residual_decay)
         state.n_temporary[matched] = 0
         state.history[1:] = state.history[:-1]
-        state.history[0] = next_history
-        state.history[0, matched] = current[matched]
+        state.history[0] = np.where(matched[:, None], current, next_history)
         # a trace found again after a gap restarts its differences: the predicted samples
         # in its history would give it a false velocity
         state.n_history = np.where(matched & in_gap, 1, np.minimum(state.n_history + 1, order_of))
