@@ -1,6 +1,6 @@
 """Figures of the wind path (dissertation 6.3.3) against the tree rig's known fan wind, and a real sonic.
 
-    /work/venv/bin/python tools/bench_wind.py [--seed 1] [--duration 18] [--sonic PATH]
+    python tools/bench_wind.py [--seed 1] [--duration 18] [--sonic PATH]
 
 Prints, for the ``tree-tips`` rig (truth traces, and the observed traces with the
 rig's jitter and gaps as a perfect labeler would give them):
@@ -11,7 +11,7 @@ rig's jitter and gaps as a perfect labeler would give them):
 * the k-epsilon budget: eq. 6.7 stepped without production against eq. 6.8's
   closed form, and the range of k;
 * the spectrum slope of eq. 6.6's noise in its inertial range, and of the real
-  20 Hz sonic anemometer record in /work/shared/data/dyco-sonic next to the
+  20 Hz sonic anemometer record in ../shared/data/dyco-sonic next to the
   von Karman model fitted to it;
 * the replay: sway amplitude of the same tree and of another tree in the
   estimated field against the recorded sway, windward against leeward tips.
