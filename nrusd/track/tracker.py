@@ -16,7 +16,7 @@ predictions erred least, and ``assignment="conflicts"`` lets the traces
 that claim a shared location share out their neighbourhoods by a Hungarian
 assignment among themselves, instead of giving all but the closest a gap.
 
-Given the rope structure (from a first pass, :func:`nrusd.track.pipeline.label_ropes`),
+Given the rope structure (from the prefix clusters, :func:`nrusd.track.pipeline.label_ropes`),
 the second round goes beyond the seed, using only the seed's own
 assumptions: a match that would stretch a rope segment (eq. 3.4) is
 refused; a trace lost for long is found again only next to a found
@@ -872,7 +872,7 @@ def track_markers(
     if structure is not None:
         # Deliberate extension of the seed: 3.4.1 lets a trace jump to a marker of another rope
         # and leaves a trace in a gap to its own stale velocity. With the rope structure known
-        # (from a first pass, or the user) stretching matches are refused, and with bridge_gaps
+        # (from the prefix clusters, or the user) stretching matches are refused, and with bridge_gaps
         # the search for a trace in a gap follows eq. 3.10 as in 3.4.5 -- the trace keeps a gap,
         # no temporary marker, for 3.4.3 to fill.
         require(all(int(r.max(initial=-1)) < clusters.n_traces for r in structure.ropes), ParameterError,
