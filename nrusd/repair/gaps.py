@@ -56,7 +56,7 @@ from threadpoolctl import threadpool_limits
 
 from nrusd.capture.model import LabeledTraces, Provenance
 from nrusd.errors import ParameterError, require
-from nrusd.repair.stretch import check_alpha, limit_stretch, segments_of_traces
+from nrusd.repair.stretch import check_alpha, limit_stretch
 from nrusd.rope.structure import RopeStructure
 
 METHODS = ("constrained", "midpoint")
@@ -357,8 +357,7 @@ class _GapFiller:
         # n_missing[m, f]: missing samples of trace m before frame f, so any run of frames is checked in O(1)
         self.n_missing = np.zeros((traces.n_markers, self.n_frames + 1), dtype=np.int64)
         self.n_missing[:, 1:] = np.cumsum(~self.present.T, axis=1)
-        self.pairs, self.rest = structure.segments()
-        self.incident = segments_of_traces(structure, traces.n_markers)
+        self.structure = structure
         # each trace's rope mates, nearest along the rope first; ties go to the marker further inside the rope,
         # so an interior marker gets one neighbour on each side; -1 pads (and fills the rows of traces on no rope)
         width = max([3] + [len(rope) - 1 for rope in structure.ropes])  # at least the three donors of the rigid estimate
@@ -459,25 +458,11 @@ class _GapFiller:
         self.limit_gap_stretch(gap)
 
     def limit_gap_stretch(self, gap: Gap) -> None:
-        """Pull filled samples back towards their rope neighbours where they would stretch a segment (eq. 3.4)."""
+        """Pull the gap's filled samples back towards their rope neighbours where they would stretch a segment (eq. 3.4)."""
         rows = slice(gap.start, gap.stop)
-        # two segments per marker: alternating projections settle both where both limits can hold; where
-        # the neighbours themselves are too far apart (a measured error), the last pass wins
-        for _ in range(10):
-            changed = False
-            for s in self.incident[gap.column]:
-                other = self.pairs[s, 1] if self.pairs[s, 0] == gap.column else self.pairs[s, 0]
-                offset = self.positions[rows, gap.column] - self.positions[rows, other]
-                length = np.linalg.norm(offset, axis=-1)
-                # a hair inside the limit: pulled back exactly onto it, rounding would leave it just beyond
-                limit = (1.0 + self.params.max_stretch) * self.rest[s] * (1.0 - 1e-9)
-                too_long = np.nan_to_num(length, nan=0.0) > limit
-                if too_long.any():
-                    changed = True
-                    self.positions[rows, gap.column][too_long] = (
-                        self.positions[rows, other][too_long] + offset[too_long] * (limit / length[too_long])[:, None])
-            if not changed:
-                break
+        movable = np.zeros((gap.length, self.positions.shape[1]), dtype=bool)
+        movable[:, gap.column] = True
+        limit_stretch(self.positions[rows], movable, self.structure, self.params.max_stretch)  # a view: in place
         self.copy_to_rope(rows, gap.column)
 
     def fill_linear(self, gap: Gap, code: Provenance) -> None:

@@ -110,6 +110,8 @@ def limit_stretch(positions: np.ndarray, movable: np.ndarray, structure: RopeStr
     """
     check_alpha(max_stretch, "max_stretch")
     pairs, rest = structure.segments()
+    can_move = movable.any(axis=0)[pairs].any(axis=1)  # segments whose two ends are fixed throughout keep their length
+    pairs, rest = pairs[can_move], rest[can_move]
     if not len(pairs):
         return
     # a hair inside the limit: a sample pulled exactly onto it could round to just beyond
