@@ -32,7 +32,6 @@ from nrusd.track.forward_difference import predict_series
 from nrusd.track.structure import order_along_rope
 from nrusd.track.tracker import (
     CAPTURED_CODES,
-    FrameLocations,
     agree_on,
     track_from_prefix,
 )
@@ -372,21 +371,23 @@ def test_jump_rope_structure_is_the_true_rope_order():
     assert list(found) in (list(truth), list(truth[::-1]))
 
 
-def test_frame_search_is_the_same_dense_or_by_kd_tree():
+def test_frame_search_finds_the_nearest_free_location_within_the_radius_as_a_kd_tree_does():
+    from scipy.spatial import cKDTree
+
+    from nrusd.track.frame_loop import _nearest_claims
+
     rng = np.random.default_rng(12)
     locations, predicted = rng.uniform(0, 0.5, (60, 3)), rng.uniform(0, 0.5, (40, 3))
-    taken = rng.random(60) < 0.3
-    dense, tree = FrameLocations(locations, 1), FrameLocations(locations, FrameLocations.DENSE_PAIRS)
-    assert dense.tree is None and tree.tree is not None
-    for mask in (None, taken):
-        distance, nearest = dense.nearest(predicted, 0.06, mask)
-        distance_tree, nearest_tree = tree.nearest(predicted, 0.06, mask)
-        np.testing.assert_array_equal(nearest, nearest_tree)
-        np.testing.assert_allclose(distance, distance_tree, atol=1e-12)
-        found = nearest < len(locations)
-        assert 0 < found.sum() < len(predicted)  # some within the bound, some not
-        if mask is not None:
-            assert not mask[nearest[found]].any()
+    radius = np.full(40, 0.06)
+    for taken in (np.zeros(60, dtype=bool), rng.random(60) < 0.3):
+        traces, points, distances = _nearest_claims(locations, predicted, radius, np.arange(40), taken)
+        free = np.nonzero(~taken)[0]
+        distance, nearest = cKDTree(locations[free]).query(predicted, distance_upper_bound=0.06)
+        within = np.nonzero(np.isfinite(distance))[0]
+        assert 0 < len(within) < len(predicted)  # some within the radius, some not
+        np.testing.assert_array_equal(traces, within)
+        np.testing.assert_array_equal(points, free[nearest[within]])
+        np.testing.assert_allclose(distances, distance[within], atol=1e-12)
 
 
 def test_conflict_assignment_gives_the_losing_trace_another_location_in_its_neighbourhood():

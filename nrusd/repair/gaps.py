@@ -51,6 +51,7 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
+from numba import njit
 from scipy.interpolate import make_interp_spline
 from threadpoolctl import threadpool_limits
 
@@ -137,7 +138,7 @@ def midpoint_estimate(
     """Eq. 3.5-3.8: estimate marker ``m_i`` at the middle frame of its gap from a neighbour ``m_j``.
 
     Also the ``N`` prediction of eq. 3.10 (3.4.5). Every argument may carry
-    leading batch dimensions ``(...)``; all positions in metres.
+    leading batch dimensions ``(...)`` (broadcast together); all positions in metres.
 
     Parameters
     ----------
@@ -155,24 +156,55 @@ def midpoint_estimate(
     Returns
     -------
     (..., 3) float
-        ``m_i^c = m_j^c + l^c d^c`` (eq. 3.8).
+        ``m_i^c = m_j^c + l^c d^c`` (eq. 3.8), computed by :func:`midpoint_point` row by row.
+    """
+    has_direction = neighbour_direction is not None
+    arrays = [m_i_start, m_i_end, m_j_start, m_j_end, m_j_mid] + ([neighbour_direction] if has_direction else [])
+    arrays = np.broadcast_arrays(*(np.asarray(a, dtype=np.float64) for a in arrays))
+    shape = arrays[0].shape
+    rows = [np.ascontiguousarray(a).reshape(-1, 3) for a in arrays]
+    if not has_direction:
+        rows.append(np.full_like(rows[0], np.nan))
+    out = np.empty_like(rows[0])
+    _midpoint_rows(*rows, has_direction, float(alpha), float(beta), out)
+    return out.reshape(shape)
 
-    Notes
-    -----
-    Two printed typos are corrected (DESIGN.md): eq. 3.6 is the average
+
+@njit(cache=True)
+def _midpoint_rows(m_i_start, m_i_end, m_j_start, m_j_end, m_j_mid, direction, has_direction, alpha, beta, out):
+    for r in range(len(out)):
+        midpoint_point(m_i_start[r], m_i_end[r], m_j_start[r], m_j_end[r], m_j_mid[r], direction[r], has_direction,
+                       alpha, beta, out[r])
+
+
+@njit(cache=True)
+def midpoint_point(m_i_start, m_i_end, m_j_start, m_j_end, m_j_mid, neighbour_direction, has_direction, alpha, beta,
+                   out):
+    """Eq. 3.5-3.8 for one marker into ``out (3,)`` (all arguments (3,); see :func:`midpoint_estimate`).
+
+    Compiled, because the tracker calls it frame by frame (3.4.5). Two
+    printed typos are corrected (DESIGN.md): eq. 3.6 is the average
     ``(m_i^k + m_i^{k+n}) / 2``, and in eq. 3.7 the direction from ``m_j``
     towards the preliminary ``m_i`` is ``(m~_i^c - m_j^c)``.
     """
-    length = 0.5 * (np.linalg.norm(m_i_start - m_j_start, axis=-1) + np.linalg.norm(m_i_end - m_j_end, axis=-1))  # eq. 3.5
-    preliminary = 0.5 * (m_i_start + m_i_end)  # eq. 3.6, corrected: average, not half the difference
-    toward = preliminary - m_j_mid  # eq. 3.7, corrected sign: from m_j towards m~_i
-    direction = alpha * toward
-    if neighbour_direction is not None:
-        usable = np.isfinite(neighbour_direction).all(axis=-1, keepdims=True)
-        direction = direction + beta * np.where(usable, neighbour_direction, 0.0)
-    norm = np.linalg.norm(direction, axis=-1, keepdims=True)
-    unit = np.where(norm > 0, direction / np.where(norm > 0, norm, 1.0), 0.0)
-    return m_j_mid + length[..., None] * unit  # eq. 3.8
+    start = end = 0.0
+    for k in range(3):
+        d_start, d_end = m_i_start[k] - m_j_start[k], m_i_end[k] - m_j_end[k]
+        start += d_start * d_start
+        end += d_end * d_end
+    length = 0.5 * (np.sqrt(start) + np.sqrt(end))  # eq. 3.5
+    usable = has_direction and np.isfinite(neighbour_direction).all()
+    direction = np.empty(3)
+    norm = 0.0
+    for k in range(3):
+        preliminary = 0.5 * (m_i_start[k] + m_i_end[k])  # eq. 3.6, corrected: average, not half the difference
+        direction[k] = alpha * (preliminary - m_j_mid[k])  # eq. 3.7, corrected sign: from m_j towards m~_i
+        if has_direction:
+            direction[k] += beta * (neighbour_direction[k] if usable else 0.0)
+        norm += direction[k] * direction[k]
+    norm = np.sqrt(norm)
+    for k in range(3):
+        out[k] = m_j_mid[k] + length * (direction[k] / norm if norm > 0 else 0.0)  # eq. 3.8
 
 
 # cubic-spline influence decays by 2 - sqrt(3) ~ 0.27 per knot, so knots beyond this many on each side of a

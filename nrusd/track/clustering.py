@@ -22,6 +22,7 @@ from scipy.spatial import cKDTree
 
 from nrusd.capture.model import UnlabeledFrames
 from nrusd.errors import CaptureContentError, ParameterError, require
+from nrusd.track.frame_loop import keep_closest
 
 
 @dataclass(frozen=True)
@@ -46,29 +47,6 @@ class PrefixClusters:
     @property
     def n_traces(self) -> int:
         return self.means.shape[0]
-
-
-def keep_closest(point_index: np.ndarray, distance: np.ndarray) -> np.ndarray:
-    """Mask of candidate (trace, point) pairs that survive the conflict rule of Fig. 3.3.
-
-    Parameters
-    ----------
-    point_index : (C,) int
-        The location each candidate trace claims.
-    distance : (C,) float
-        Distance from the trace's prediction to that location, metres.
-
-    Returns
-    -------
-    (C,) bool
-        A location claimed by several traces stays with the closest one; the
-        other traces get a gap (ties go to the earlier candidate).
-    """
-    order = np.argsort(distance, kind="stable")
-    _, first = np.unique(point_index[order], return_index=True)
-    keep = np.zeros(len(point_index), dtype=bool)
-    keep[order[first]] = True
-    return keep
 
 
 def _without_split_duplicates(kept: np.ndarray, means: np.ndarray, counts: np.ndarray, distance: float) -> np.ndarray:

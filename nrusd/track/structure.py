@@ -21,7 +21,6 @@ from scipy.spatial.distance import pdist, squareform
 
 from nrusd.capture.model import LabeledTraces
 from nrusd.errors import CaptureContentError, ParameterError, require
-from nrusd.repair.gaps import midpoint_estimate
 from nrusd.rope.structure import RopeStructure
 
 UP_AXIS = 1  # Y up (DESIGN.md): the anchored end of a hanging rope is its highest marker
@@ -171,15 +170,15 @@ def structure_from_ids(
 
 
 class StructuralEstimate:
-    """The ``N`` term of eq. 3.10: where the rope's shape puts a lost marker (eq. 3.5-3.8).
+    """Who steers a lost rope marker in eq. 3.10's ``N`` term (eq. 3.5-3.8), and its last sightings.
 
-    For a lost marker ``i`` with an adjacent marker ``j`` on its rope, eq. 3.5
-    has only one known end, the last sighting ``k`` of ``i``, so the segment
-    length is ``||m_i^k - m_j^k||`` and the preliminary position is ``m_i^k``
-    (the motion term ``V`` enters through eq. 3.10 instead). The direction
-    (eq. 3.7) blends the way from ``m_j`` now towards ``m~_i`` with the
-    direction from ``m_j`` across to the marker on ``i``'s other side (or,
-    at a rope end, from the marker beyond ``j`` to ``j``).
+    For a lost marker ``i``: the adjacent marker ``j`` on its rope, and the
+    two markers whose difference gives eq. 3.7's second direction (from
+    ``j`` across to the marker on ``i``'s other side or, at a rope end, from
+    the marker beyond ``j`` to ``j``); ``seen_i``/``seen_j (M, 3)`` hold
+    where ``i`` and ``j`` were when ``i`` was last seen (eq. 3.5's ``k``),
+    updated by the tracker. The estimate itself is
+    :func:`nrusd.track.frame_loop._structural_estimate`.
 
     Parameters
     ----------
@@ -229,24 +228,3 @@ class StructuralEstimate:
             column = np.tile(getattr(self, name), n_copies)
             setattr(copy, name, np.where(column >= 0, column + shift, -1))
         return copy
-
-    def observe(self, located: np.ndarray, matched: np.ndarray) -> None:
-        """Remember where each matched marker and its neighbour were (the ``k`` of eq. 3.5)."""
-        self.seen_i[matched] = located[matched]
-        has_j = matched & (self.adjacent >= 0)
-        self.seen_j[has_j] = located[self.adjacent[has_j]]
-
-    def estimate(self, located: np.ndarray, rows: np.ndarray) -> np.ndarray:
-        """(len(rows), 3) ``N`` of traces ``rows`` from this frame's ``located (M, 3)`` positions; NaN if unknown."""
-        out = np.full((len(rows), 3), np.nan)
-        has_j = self.adjacent[rows] >= 0
-        rows, where = rows[has_j], np.nonzero(has_j)[0]
-        if not len(rows):
-            return out
-        j = self.adjacent[rows]
-        across = np.full((len(rows), 3), np.nan)
-        has = self.across_from[rows] >= 0
-        across[has] = located[self.across_to[rows[has]]] - located[self.across_from[rows[has]]]
-        seen_i, seen_j = self.seen_i[rows], self.seen_j[rows]
-        out[where] = midpoint_estimate(seen_i, seen_i, seen_j, seen_j, located[j], across, self.alpha, self.beta)
-        return out

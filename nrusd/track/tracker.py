@@ -28,31 +28,22 @@ A trace found again restarts its differences from that sample.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-from typing import Callable, Protocol, Sequence
+from typing import Callable, Sequence
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
-from scipy.spatial import cKDTree
-from scipy.spatial.distance import cdist
 
 from nrusd.capture.model import LabeledTraces, Provenance, UnlabeledFrames
 from nrusd.errors import CaptureContentError, ParameterError, require
 from nrusd.rope.structure import RopeStructure
-from nrusd.track.clustering import (
-    PrefixClusters,
-    cluster_stationary_prefix,
-    keep_closest,
-)
+from nrusd.track.clustering import PrefixClusters, cluster_stationary_prefix
 from nrusd.track.forward_difference import MAX_ORDER, weight_table
+from nrusd.track.frame_loop import track_frames
 from nrusd.track.structure import StructuralEstimate
 
 # samples that are an input location, as measured or moved unchanged by repair (swaps 3.4.2, unused data 3.4.4)
 CAPTURED_CODES = (Provenance.MEASURED, Provenance.SWAPPED, Provenance.RECOVERED_UNUSED)
 
-ASSIGNMENTS = ("nearest", "conflicts", "optimal")
-# Beyond two frames of dead reckoning an acceleration term only amplifies the
-# jitter of the last samples, so a trace in a gap extrapolates at most its velocity.
-COAST_ORDER = 2
+ASSIGNMENTS = ("nearest", "conflicts", "optimal")  # the order of nrusd.track.frame_loop's rule codes
 
 
 @dataclass(frozen=True)
@@ -210,36 +201,6 @@ class TrackResult:
         return slice(n - self.stationary_frames, n) if self.reverse else slice(0, self.stationary_frames)
 
 
-class TemporaryMarkerModel(Protocol):
-    """What the tracker needs to keep traces alive with temporary markers (3.4.5)."""
-
-    enabled: np.ndarray  # (M,) bool: traces bridged through gaps by eq. 3.10
-    emit_temporary: bool  # output the bridged locations as temporary markers (else they stay gaps)
-
-    def observe(self, located: np.ndarray, matched: np.ndarray) -> None:
-        """Called every frame with the (M, 3) locations and the (M,) mask of traces that found one."""
-
-    def estimate(self, located: np.ndarray, rows: np.ndarray) -> np.ndarray:
-        """(len(rows), 3) structure-based location N (eq. 3.5-3.8) of traces ``rows``; NaN where unknown.
-
-        ``located`` (M, 3) holds this frame's locations where found, the predictions elsewhere.
-        """
-
-    def repeated(self, n_copies: int) -> TemporaryMarkerModel:
-        """The same model, fresh, over ``n_copies`` copies of the traces stacked side by side (lockstep variants)."""
-
-
-@dataclass
-class _TrackState:
-    """Per-trace state carried from frame to frame."""
-
-    history: np.ndarray  # (S, M, 3): history[w - 1] = location w frames ago (measured, or predicted in a gap)
-    n_history: np.ndarray  # (M,) int: how many history rows hold a location
-    gap_length: np.ndarray  # (M,) int: frames since the last measured location
-    n_temporary: np.ndarray  # (M,) int: consecutive temporary markers (3.4.5)
-    residual: np.ndarray | None = None  # (S, M): running mean squared miss of the order-(s + 1) prediction, m^2
-
-
 def reverse_frames(frames: UnlabeledFrames) -> tuple[UnlabeledFrames, np.ndarray]:
     """The capture in reverse time order (3.5) and, per reversed point, its index in ``frames``."""
     frame_of_point = frames.frame_of_point()
@@ -266,212 +227,6 @@ def unused_frames(frames: UnlabeledFrames, is_used: np.ndarray) -> tuple[Unlabel
     return unused, index
 
 
-def _predict_adaptive(state: _TrackState, table: np.ndarray, max_coast_frames: int):
-    """Every order's prediction (eq. 3.1-3.2) and, per trace, that of the order that erred least lately.
-
-    An extension of 3.4.1, where one order ``s`` serves the whole session: a
-    rope hanging still is best held (order 1), a swinging one extrapolated
-    (order 2), a struck one needs its acceleration (order 3) -- and in one
-    session each marker passes through all three. The order whose running
-    mean squared miss (``state.residual``) is smallest is used; orders
-    beyond a trace's history, beyond :data:`COAST_ORDER` in a gap, and any
-    but 1 after ``max_coast_frames`` of gap are not eligible; ties go to the higher order.
-
-    Returns
-    -------
-    candidates : (S, M, 3) float64
-        ``candidates[s - 1]`` is the order-``s`` prediction (eq. 3.1-3.2).
-    predicted : (M, 3) float64
-        The chosen prediction of every trace.
-    """
-    n_orders, n_traces = state.residual.shape
-    candidates = np.einsum("sw,wmk->smk", table[1:], state.history)
-    limit = np.minimum(state.n_history, n_orders)
-    coasting = state.gap_length > 0
-    limit[coasting] = np.minimum(limit[coasting], COAST_ORDER)
-    limit[state.gap_length > max_coast_frames] = 1
-    eligible = np.arange(1, n_orders + 1)[:, None] <= limit[None, :]
-    # ties go to the higher order: every order predicts alike for a still marker, and
-    # at the onset of motion (equal misses so far) the higher order follows it sooner
-    orders = n_orders - np.argmin(np.where(eligible, state.residual, np.inf)[::-1], axis=0)
-    return candidates, candidates[orders - 1, np.arange(n_traces)]
-
-
-def _update_residuals(state: _TrackState, candidates: np.ndarray, current: np.ndarray, matched: np.ndarray,
-                      decay: float) -> None:
-    """Fold this frame's miss of every order's prediction into ``state.residual``, in place.
-
-    Only traces found in this frame and the previous one count: across a gap
-    the history holds predictions, and their miss says nothing about the order.
-    """
-    followed = matched & (state.gap_length == 0)
-    if not followed.any():
-        return
-    miss = candidates[:, followed] - current[None, followed]
-    valid = np.arange(1, len(candidates) + 1)[:, None] <= state.n_history[None, followed]
-    old = state.residual[:, followed]
-    state.residual[:, followed] = np.where(valid, (1 - decay) * old + decay * np.einsum("smk,smk->sm", miss, miss), old)
-
-
-class FrameLocations:
-    """One frame's locations, searched for the nearest free one to each prediction (Fig. 3.3 neighbourhoods).
-
-    A frame of a rope session holds tens of locations: a distance matrix
-    against the predictions costs less than building a KD-tree, so frames
-    with up to :attr:`DENSE_PAIRS` trace-location pairs are searched densely
-    and larger ones with ``scipy.spatial.cKDTree``.
-    """
-
-    # measured, build + one query (cdist vs cKDTree): 25 vs 72 us at 55 traces x 60 locations, 140 vs 172 us
-    # at 200 x 200, 289 vs 166 us at 300 x 300 (one core, Dec 2026)
-    DENSE_PAIRS = 60_000
-
-    def __init__(self, locations: np.ndarray, n_traces: int) -> None:
-        self.locations = locations
-        self.tree = None
-        if len(locations) * n_traces > self.DENSE_PAIRS:
-            # one leaf, no balancing: the fastest tree to build for one query round
-            self.tree = cKDTree(locations, leafsize=64, balanced_tree=False, compact_nodes=False)
-
-    def nearest(self, predicted: np.ndarray, bound: float, taken: np.ndarray | None = None):
-        """(distance, index) of the nearest location not ``taken`` to each of ``predicted (Q, 3)``.
-
-        Where none lies within ``bound`` metres the distance is inf and the
-        index ``len(locations)``, as ``cKDTree.query`` reports it.
-        """
-        n_locations = len(self.locations)
-        if self.tree is None:
-            squared = cdist(predicted, self.locations, "sqeuclidean")
-            if taken is not None:
-                squared[:, taken] = np.inf
-            nearest = np.argmin(squared, axis=1)
-            distance = np.sqrt(np.maximum(squared[np.arange(len(predicted)), nearest], 0.0))
-            outside = ~(distance <= bound)
-            distance[outside], nearest[outside] = np.inf, n_locations
-            return distance, nearest
-        if taken is None:
-            return self.tree.query(predicted, distance_upper_bound=bound)
-        k = min(4, n_locations)  # the nearest free location is among the few nearest
-        distance, nearest = self.tree.query(predicted, k=k, distance_upper_bound=bound)
-        distance, nearest = distance.reshape(len(predicted), k), nearest.reshape(len(predicted), k)
-        free = nearest < n_locations
-        free[free] = ~taken[nearest[free]]
-        first = np.argmax(free, axis=1)
-        rows = np.arange(len(predicted))
-        found = free[rows, first]
-        return np.where(found, distance[rows, first], np.inf), np.where(found, nearest[rows, first], n_locations)
-
-
-def _match_nearest(frame: FrameLocations, predicted: np.ndarray, radius: np.ndarray,
-                   candidates: np.ndarray | None = None, taken: np.ndarray | None = None, resolve: bool = False):
-    """Fig. 3.3: each candidate trace takes its nearest location within its radius; conflicts go to the closest.
-
-    ``candidates`` (default all traces) are the traces that search;
-    locations already ``taken`` are skipped. With ``resolve`` (``assignment
-    = "conflicts"``, an extension of Fig. 3.3) a trace that loses a shared
-    location may still take another one in its neighbourhood: the traces
-    claiming shared locations are given the locations within their radii
-    that no other trace claims by a minimum-total-distance (Hungarian)
-    assignment among themselves only.
-    Returns (trace indices, location indices) of the matches.
-    """
-    if candidates is not None:
-        predicted, radius = predicted[candidates], radius[candidates]
-    distance, nearest = frame.nearest(predicted, float(radius.max()), taken)
-    ok = distance <= radius
-    trace_index = np.nonzero(ok)[0] if candidates is None else candidates[ok]
-    return _settle_claims(frame, trace_index, nearest[ok], distance[ok], predicted[ok], radius[ok], taken, resolve)
-
-
-def _settle_claims(frame: FrameLocations, trace_index: np.ndarray, point_index: np.ndarray, distance: np.ndarray,
-                   predicted: np.ndarray, radius: np.ndarray, taken: np.ndarray | None, resolve: bool):
-    """Fig. 3.3's conflict rule on claims ``trace_index -> point_index`` (C,) at ``distance`` from ``predicted (C, 3)``.
-
-    See :func:`_match_nearest`; returns the (trace indices, location indices) that stand.
-    """
-    claims = np.bincount(point_index, minlength=1)
-    if claims.max(initial=0) <= 1:
-        return trace_index, point_index  # no location claimed twice (the usual frame)
-    if not resolve:
-        keep = keep_closest(point_index, distance)
-        return trace_index[keep], point_index[keep]
-    shared = claims[point_index] > 1
-    alone = np.zeros(len(frame.locations), dtype=bool)
-    alone[point_index[~shared]] = True
-    if taken is not None:
-        alone |= taken
-    rivals = trace_index[shared]
-    offset = frame.locations[None, :, :] - predicted[shared][:, None, :]
-    cost = np.sqrt(np.einsum("ijk,ijk->ij", offset, offset))
-    allowed = (cost <= radius[shared][:, None]) & ~alone[None, :]
-    # a disallowed pair costs more than any set of allowed ones, so it is chosen only when forced (and then dropped)
-    rows, cols = linear_sum_assignment(np.where(allowed, cost, 1.0 + cost[allowed].sum()))
-    good = allowed[rows, cols]
-    return (np.concatenate([trace_index[~shared], rivals[rows[good]]]),
-            np.concatenate([point_index[~shared], cols[good]]))
-
-
-def _match_optimal(frame: FrameLocations, predicted: np.ndarray, radius: np.ndarray,
-                   candidates: np.ndarray | None = None, taken: np.ndarray | None = None):
-    """Minimum-total-distance one-to-one assignment within the same neighbourhoods (Hungarian)."""
-    candidates = np.arange(len(predicted)) if candidates is None else candidates
-    locations = frame.locations
-    cost = np.linalg.norm(predicted[candidates, None, :] - locations[None, :, :], axis=2)
-    allowed = cost <= radius[candidates, None]
-    if taken is not None:
-        allowed &= ~taken[None, :]
-    # out-of-neighbourhood pairs cost more than any allowed set of pairs, so they are taken only when forced
-    big = 1.0 + float(cost[allowed].sum()) if allowed.any() else 1.0
-    rows, cols = linear_sum_assignment(np.where(allowed, cost, big))
-    ok = allowed[rows, cols]
-    return candidates[rows[ok]], cols[ok]
-
-
-def _drop_stretched(point_of: np.ndarray, locations: np.ndarray, predicted: np.ndarray, pairs: np.ndarray,
-                    limit: np.ndarray, only: np.ndarray | None = None) -> None:
-    """Undo assignments that would stretch a rope segment (eq. 3.4), in place.
-
-    Of the two ends of a stretched segment, the one farther from its
-    prediction loses its location (it is the likelier wrong match); with
-    ``only``, just those traces may lose theirs (the other end was accepted before).
-    """
-    a, b = pairs[:, 0], pairs[:, 1]
-    both = (point_of[a] >= 0) & (point_of[b] >= 0)
-    if not both.any():
-        return
-    a, b, limit = a[both], b[both], limit[both]
-    pa, pb = locations[point_of[a]], locations[point_of[b]]
-    stretched = np.einsum("ij,ij->i", pa - pb, pa - pb) > limit
-    if not stretched.any():
-        return
-    a, b, pa, pb = a[stretched], b[stretched], pa[stretched], pb[stretched]
-    miss_a = np.einsum("ij,ij->i", pa - predicted[a], pa - predicted[a])
-    miss_b = np.einsum("ij,ij->i", pb - predicted[b], pb - predicted[b])
-    if only is None:
-        suspect = np.where(miss_a >= miss_b, a, b)
-    else:  # pairs of two earlier-accepted ends were checked before and are not stretched
-        suspect = np.where(np.isin(a, only), a, b)
-    point_of[suspect] = -1
-
-
-def _drop_unanchored(point_of: np.ndarray, is_lost: np.ndarray, pairs: np.ndarray) -> None:
-    """A trace lost for long may only take a location next to a found rope neighbour, in place.
-
-    Its prediction has drifted, so a location near it is as likely another
-    lost marker; a found neighbour (checked by the stretch gate) anchors it.
-    A trace on no rope (an actor's) has no anchor and stays lost: measured on
-    the jump rope (seeds 1-3), letting actor traces re-acquire raised their
-    coverage from 75-88 % to 94-97 % but their accuracy fell to 98.5 % on one seed.
-    """
-    candidates = is_lost & (point_of >= 0)
-    if not candidates.any():
-        return
-    found = point_of >= 0
-    anchors = (np.bincount(pairs[:, 0], found[pairs[:, 1]], minlength=len(point_of))
-               + np.bincount(pairs[:, 1], found[pairs[:, 0]], minlength=len(point_of)))
-    point_of[candidates & (anchors == 0)] = -1
-
-
 # parameters the variants of one lockstep pass may differ in; the loop shares all the others
 VARIANT_FIELDS = ("order", "assignment")
 
@@ -483,60 +238,13 @@ def _check_variants(variants: Sequence[TrackParams]) -> None:
             f"trackers run together may differ only in {' and '.join(VARIANT_FIELDS)}")
 
 
-def _match_variants(frame: FrameLocations, predicted: np.ndarray, radius: np.ndarray, rules: tuple[str, ...],
-                    n_traces: int) -> tuple[np.ndarray, np.ndarray]:
-    """Fig. 3.3 for ``len(rules)`` variants' stacked traces at once: (trace indices, location indices).
-
-    Trace ``v * n_traces + j`` is trace ``j`` of variant ``v``; each variant
-    may take a location once. One nearest-location search serves every
-    variant; where two traces of a variant claim one location, that
-    variant's rule settles it (:func:`_settle_claims`); the optimal rule
-    runs on its own (:func:`_match_optimal`).
-    """
-    distance, nearest = frame.nearest(predicted, float(radius.max()))
-    ok = distance <= radius
-    trace_index, point_index, distance = np.nonzero(ok)[0], nearest[ok], distance[ok]
-    variant = trace_index // n_traces
-    key = variant * len(frame.locations) + point_index
-    shared = np.bincount(key)[key] > 1
-    own_rule = [v for v, rule in enumerate(rules) if rule == "optimal" or (rule == "conflicts" and shared[variant == v].any())]
-    if not (shared.any() or own_rule):
-        return trace_index, point_index
-    by_own_rule = np.zeros(len(rules), dtype=bool)
-    by_own_rule[own_rule] = True
-    by_own_rule = by_own_rule[variant]
-    # the nearest rule of Fig. 3.3, for every variant at once: of the traces sharing a location, the closest keeps it
-    contested = np.nonzero(shared & ~by_own_rule)[0]
-    keep = ~shared & ~by_own_rule
-    keep[contested[keep_closest(key[contested], distance[contested])]] = True
-    traces, points = [trace_index[keep]], [point_index[keep]]
-    for v in own_rule:
-        if rules[v] == "optimal":
-            t, q = _match_optimal(frame, predicted, radius, np.arange(v * n_traces, (v + 1) * n_traces))
-        else:
-            mine = variant == v
-            t = trace_index[mine]
-            t, q = _settle_claims(frame, t, point_index[mine], distance[mine], predicted[t], radius[t], None, resolve=True)
-        traces.append(t)
-        points.append(q)
-    return np.concatenate(traces), np.concatenate(points)
-
-
-def _match_one(rule: str, frame: FrameLocations, predicted: np.ndarray, radius: np.ndarray, candidates: np.ndarray,
-               taken: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """The ``candidates``' matches by one variant's assignment ``rule``, skipping ``taken`` locations."""
-    if rule == "optimal":
-        return _match_optimal(frame, predicted, radius, candidates, taken)
-    return _match_nearest(frame, predicted, radius, candidates, taken, resolve=rule == "conflicts")
-
-
 def track_from_prefix(
     frames: UnlabeledFrames,
     variants: Sequence[TrackParams],
     initial_source: np.ndarray,
     initial_means: np.ndarray,
     *,
-    temporary: TemporaryMarkerModel | None = None,
+    temporary: StructuralEstimate | None = None,
     segments: tuple[np.ndarray, np.ndarray] | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> list[tuple[np.ndarray, np.ndarray | None, np.ndarray | None]]:
@@ -547,7 +255,8 @@ def track_from_prefix(
     are stacked side by side and every frame is predicted, searched and
     gated for all of them at once, each keeping its own state and its own
     claims on the frame's locations. The result of each is the same as
-    tracking with it alone; the per-frame cost is shared.
+    tracking with it alone; the per-frame cost is shared. The frame loop
+    itself is compiled (:func:`nrusd.track.frame_loop.track_frames`).
 
     Parameters
     ----------
@@ -559,7 +268,7 @@ def track_from_prefix(
         Prefix labeling from the first round (-1 for a gap).
     initial_means : (M, 3) float64
         Prefix mean of every trace, metres (stands in for prefix gaps).
-    temporary : TemporaryMarkerModel, optional
+    temporary : StructuralEstimate, optional
         Bridges its ``enabled`` traces through gaps by predicting
         ``F = alpha V + (1 - alpha) N`` (eq. 3.10), and outputs those
         locations as temporary markers if it says so (3.4.5).
@@ -583,114 +292,38 @@ def track_from_prefix(
     n_prefix, n_traces = initial_source.shape
     n_variants, n_frames = len(variants), frames.n_frames
     n_all = n_variants * n_traces
-    order_of = np.repeat([v.order for v in variants], n_traces)  # (V M,) each stacked trace's order s
+    order_of = np.repeat([v.order for v in variants], n_traces).astype(np.int64)  # (V M,) each stacked trace's order s
     max_order = int(order_of.max())
-    rules = tuple(v.assignment for v in variants)
+    rules = np.array([ASSIGNMENTS.index(v.assignment) for v in variants], dtype=np.int64)
     source = np.full((n_frames, n_all), -1, dtype=np.int64)
     source[:n_prefix] = np.tile(initial_source, n_variants)
     emit = temporary is not None and temporary.emit_temporary
-    temporary_positions = np.full((n_frames, n_all, 3), np.nan) if emit else None
-    is_temporary = np.zeros((n_frames, n_all), dtype=bool) if emit else None
+    temporary_positions = np.full((n_frames if emit else 0, n_all, 3), np.nan)
+    is_temporary = np.zeros((n_frames if emit else 0, n_all), dtype=bool)
     # Seed the history with the prefix's last samples; the prefix is stationary, so its mean fills gaps.
     history = np.empty((max_order, n_all, 3))
     for w in range(1, max_order + 1):
         row = initial_source[max(n_prefix - w, 0)]
         history[w - 1] = np.tile(np.where((row >= 0)[:, None], frames.positions[np.maximum(row, 0)], initial_means),
                                  (n_variants, 1))
-    state = _TrackState(history=history, n_history=order_of.copy(), gap_length=np.zeros(n_all, np.int64),
-                        n_temporary=np.zeros(n_all, np.int64),
-                        residual=np.zeros((max_order, n_all)) if params.adaptive_order else None)
-    table = weight_table(max_order)
-    if temporary is not None:
-        temporary = temporary.repeated(n_variants)
-    enabled = temporary.enabled if temporary is not None else np.zeros(n_all, dtype=bool)
-    gate = None
+    n_history, gap_length, n_temporary = order_of.copy(), np.zeros(n_all, np.int64), np.zeros(n_all, np.int64)
+    residual = np.zeros((max_order, n_all))  # running mean squared miss of each order (adaptive_order), m^2
+    temporary = (temporary or StructuralEstimate(RopeStructure(ropes=(), rest_lengths=()), n_traces)).repeated(n_variants)
+    pairs, limits = np.zeros((0, 2), dtype=np.int64), np.zeros(0)
     if segments is not None and len(segments[0]) and params.stretch_gate > 0:
         # squared limits, compared with squared lengths; the pairs repeat in every variant's block
-        pairs = np.concatenate([segments[0] + v * n_traces for v in range(n_variants)])
-        gate = (pairs, np.tile(((1.0 + params.stretch_gate) * segments[1]) ** 2, n_variants))
-    offsets, positions = frames.frame_offsets, frames.positions
+        pairs = np.concatenate([segments[0] + v * n_traces for v in range(n_variants)]).astype(np.int64)
+        limits = np.tile(((1.0 + params.stretch_gate) * segments[1]) ** 2, n_variants)
     step = max(1, (n_frames - n_prefix) // 100)
-    base_radius = np.full(n_all, params.search_radius)
-    growth = params.search_radius * params.gap_radius_growth
-    for i in range(n_prefix, n_frames):
-        lo, hi = offsets[i], offsets[i + 1]
-        locations = positions[lo:hi]
-        gap_length = state.gap_length
-        in_gap = gap_length > 0
-        if state.residual is not None:
-            candidates, predicted = _predict_adaptive(state, table, params.max_coast_frames)
-        else:
-            orders = np.minimum(state.n_history, order_of)
-            if in_gap.any():
-                orders[in_gap] = np.minimum(orders[in_gap], COAST_ORDER)
-                orders[gap_length > params.max_coast_frames] = 1
-            # eq. 3.1-3.2 per trace; the history is always finite here and every order >= 1
-            predicted = np.einsum("ms,smk->mk", table[orders], state.history)
-        # the prediction drifts while a trace coasts through a gap: its neighbourhood grows
-        radius = base_radius + growth * np.minimum(gap_length, params.max_coast_frames) if in_gap.any() else base_radius
-        point_of = np.full(n_all, -1, dtype=np.int64)  # this frame's location of each trace
-        frame = None
-        if hi > lo:
-            frame = FrameLocations(locations, n_all)
-            trace_index, point_index = _match_variants(frame, predicted, radius, rules, n_traces)
-            point_of[trace_index] = point_index
-            if gate is not None:
-                _drop_stretched(point_of, locations, predicted, *gate)
-                _drop_unanchored(point_of, gap_length > params.max_coast_frames, gate[0])
-        matched = point_of >= 0
-        current = np.where(matched[:, None], locations[point_of], np.nan) if frame is not None else np.full((n_all, 3), np.nan)
-        next_history = predicted
-        need = enabled & ~matched
-        if need.any():
-            state.n_temporary[need] += 1
-            # eq. 3.10 with alpha = 1 / (consecutive temporaries) is F = V on a gap's first frame,
-            # which already found nothing; blend, and search again, from the second frame on
-            rows = np.nonzero(need & (state.n_temporary > 1))[0]
-            if len(rows):
-                alpha = 1.0 / state.n_temporary[rows, None]
-                located = np.where(matched[:, None], current, predicted)
-                structural = temporary.estimate(located, rows)
-                blend = np.where(np.isfinite(structural), alpha * predicted[rows] + (1 - alpha) * structural,
-                                 predicted[rows])
-                next_history = predicted.copy()
-                next_history[rows] = blend
-                # a blend close to V would only repeat the search that failed
-                moved = np.einsum("ij,ij->i", blend - predicted[rows], blend - predicted[rows]) > (0.25 * radius[rows]) ** 2
-                retry = rows[moved]
-                if frame is not None and len(retry):
-                    found_by = []
-                    for v in np.unique(retry // n_traces):
-                        block = slice(v * n_traces, (v + 1) * n_traces)
-                        taken = np.zeros(hi - lo, dtype=bool)
-                        taken[point_of[block][matched[block]]] = True
-                        trace_index, point_index = _match_one(rules[v], frame, next_history, radius,
-                                                              retry[retry // n_traces == v], taken)
-                        point_of[trace_index] = point_index
-                        found_by.append(trace_index)
-                    if gate is not None:
-                        _drop_stretched(point_of, locations, next_history, *gate, only=np.concatenate(found_by))
-                        _drop_unanchored(point_of, gap_length > params.max_coast_frames, gate[0])
-                    found = retry[point_of[retry] >= 0]
-                    matched[found] = True
-                    current[found] = locations[point_of[found]]
-            if emit:
-                still = need & ~matched
-                temporary_positions[i, still] = next_history[still]
-                is_temporary[i, still] = True
-        if temporary is not None:
-            temporary.observe(current, matched)
-        source[i] = np.where(matched, lo + point_of, -1)
-        if state.residual is not None:
-            _update_residuals(state, candidates, current, matched, params.order_residual_decay)
-        state.n_temporary[matched] = 0
-        state.history[1:] = state.history[:-1]
-        state.history[0] = np.where(matched[:, None], current, next_history)
-        # a trace found again after a gap restarts its differences: the predicted samples
-        # in its history would give it a false velocity
-        state.n_history = np.where(matched & in_gap, 1, np.minimum(state.n_history + 1, order_of))
-        state.gap_length = np.where(matched, 0, gap_length + 1)
-        if progress is not None and (i - n_prefix) % step == step - 1:
+    for start in range(n_prefix, n_frames, step):
+        stop = min(start + step, n_frames)
+        track_frames(start, stop, frames.positions, frames.frame_offsets, history, n_history, gap_length, n_temporary,
+                     residual, params.adaptive_order, order_of, weight_table(max_order), rules, n_traces,
+                     params.search_radius, params.search_radius * params.gap_radius_growth, params.max_coast_frames,
+                     params.order_residual_decay, pairs, limits, temporary.enabled, emit, temporary.adjacent,
+                     temporary.across_from, temporary.across_to, temporary.seen_i, temporary.seen_j,
+                     temporary.alpha, temporary.beta, source, temporary_positions, is_temporary)
+        if progress is not None and stop - start == step:
             progress(step)
     blocks = [slice(v * n_traces, (v + 1) * n_traces) for v in range(n_variants)]
     return [(source[:, b], None if not emit else temporary_positions[:, b], None if not emit else is_temporary[:, b])

@@ -1,0 +1,470 @@
+"""The frame-by-frame loop of the second round of clustering (3.4.1, Fig. 3.3; 3.4.5), compiled with numba.
+
+Forward-differencing tracking is sequential: every frame's prediction needs
+the previous frame's matches, so it cannot be vectorized across frames, and
+a numpy formulation pays its per-call overhead (~60 calls, ~220 us for
+three lockstep variants of 55 traces) on every frame. These loops do the
+same arithmetic per trace and location, in the same order, so they give
+the same labelings as that formulation (checked bit for bit on the bench
+and rig scenes when they replaced it) at a fraction of the cost. The
+Hungarian assignments of the ``conflicts`` and ``optimal`` rules stay with
+``scipy.optimize.linear_sum_assignment``, called through ``numba.objmode``.
+
+The conventions are those of :func:`nrusd.track.tracker.track_from_prefix`:
+traces of ``V`` variants stacked side by side (trace ``v * M + j`` is trace
+``j`` of variant ``v``), each variant taking a location at most once.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, objmode
+from scipy.optimize import linear_sum_assignment
+
+from nrusd.repair.gaps import midpoint_point
+
+# assignment rules, as TrackParams.assignment names them (ASSIGNMENTS order)
+NEAREST, CONFLICTS, OPTIMAL = 0, 1, 2
+# Beyond two frames of dead reckoning an acceleration term only amplifies the
+# jitter of the last samples, so a trace in a gap extrapolates at most its velocity.
+COAST_ORDER = 2
+
+
+@njit(cache=True)
+def keep_closest(point_index, distance):
+    """Mask of candidate (trace, point) pairs that survive the conflict rule of Fig. 3.3.
+
+    Parameters
+    ----------
+    point_index : (C,) int
+        The location each candidate trace claims.
+    distance : (C,) float
+        Distance from the trace's prediction to that location, metres.
+
+    Returns
+    -------
+    (C,) bool
+        A location claimed by several traces stays with the closest one; the
+        other traces get a gap (ties go to the earlier candidate).
+    """
+    n_points = 1
+    for c in range(len(point_index)):
+        n_points = max(n_points, point_index[c] + 1)
+    best = np.full(n_points, -1, dtype=np.int64)
+    for c in range(len(point_index)):
+        p = point_index[c]
+        if best[p] < 0 or distance[c] < distance[best[p]]:
+            best[p] = c
+    keep = np.zeros(len(point_index), dtype=np.bool_)
+    for p in range(n_points):
+        if best[p] >= 0:
+            keep[best[p]] = True
+    return keep
+
+
+@njit(cache=True)
+def _squared_distance(a, b):
+    d0, d1, d2 = a[0] - b[0], a[1] - b[1], a[2] - b[2]
+    return d0 * d0 + d1 * d1 + d2 * d2
+
+
+@njit(cache=True)
+def _nearest_claims(locations, predicted, radius, candidates, taken):
+    """Fig. 3.3 neighbourhoods: each of ``candidates`` claims its nearest free location within its radius.
+
+    Returns (trace indices, location indices, distances) of the claims, in ``candidates`` order.
+    """
+    n = len(candidates)
+    traces = np.empty(n, dtype=np.int64)
+    points = np.empty(n, dtype=np.int64)
+    distances = np.empty(n)
+    n_claims = 0
+    for c in range(n):
+        t = candidates[c]
+        best, nearest = np.inf, -1
+        for p in range(len(locations)):
+            if taken[p]:
+                continue
+            squared = _squared_distance(predicted[t], locations[p])
+            if squared < best:
+                best, nearest = squared, p
+        if nearest < 0:
+            continue
+        distance = np.sqrt(max(best, 0.0))
+        if distance <= radius[t]:
+            traces[n_claims], points[n_claims], distances[n_claims] = t, nearest, distance
+            n_claims += 1
+    return traces[:n_claims], points[:n_claims], distances[:n_claims]
+
+
+@njit(cache=True)
+def _assign(cost, allowed):
+    """Hungarian assignment on ``cost`` where ``allowed``; pairs outside it cost more than any allowed set.
+
+    Returns the (rows, cols) of the allowed pairs chosen.
+    """
+    with objmode(rows="int64[:]", cols="int64[:]"):
+        # a disallowed pair costs more than any set of allowed ones, so it is chosen only when forced (and then dropped)
+        big = 1.0 + float(cost[allowed].sum()) if allowed.any() else 1.0
+        rows, cols = linear_sum_assignment(np.where(allowed, cost, big))
+        good = allowed[rows, cols]
+        rows, cols = rows[good].astype(np.int64), cols[good].astype(np.int64)
+    return rows, cols
+
+
+@njit(cache=True)
+def _resolve_conflicts(locations, predicted, radius, traces, points, taken):
+    """The ``conflicts`` rule on claims ``traces -> points``: rivals for a shared location share out the free ones.
+
+    An extension of Fig. 3.3: the traces claiming shared locations are given
+    the locations within their radii that no other trace claims (nor
+    ``taken``) by a minimum-total-distance (Hungarian) assignment among
+    themselves only. Returns the (trace indices, location indices) that stand.
+    """
+    n_locations = len(locations)
+    claims = np.zeros(n_locations, dtype=np.int64)
+    for c in range(len(points)):
+        claims[points[c]] += 1
+    alone = taken.copy()
+    n_shared = 0
+    for c in range(len(points)):
+        if claims[points[c]] > 1:
+            n_shared += 1
+        else:
+            alone[points[c]] = True
+    if n_shared == 0:
+        return traces, points
+    rivals = np.empty(n_shared, dtype=np.int64)
+    out_traces = np.empty(len(points), dtype=np.int64)
+    out_points = np.empty(len(points), dtype=np.int64)
+    n_out = r = 0
+    for c in range(len(points)):
+        if claims[points[c]] > 1:
+            rivals[r] = traces[c]
+            r += 1
+        else:
+            out_traces[n_out], out_points[n_out] = traces[c], points[c]
+            n_out += 1
+    cost = np.empty((n_shared, n_locations))
+    allowed = np.empty((n_shared, n_locations), dtype=np.bool_)
+    for r in range(n_shared):
+        t = rivals[r]
+        for p in range(n_locations):
+            cost[r, p] = np.sqrt(_squared_distance(locations[p], predicted[t]))
+            allowed[r, p] = cost[r, p] <= radius[t] and not alone[p]
+    rows, cols = _assign(cost, allowed)
+    for k in range(len(rows)):
+        out_traces[n_out], out_points[n_out] = rivals[rows[k]], cols[k]
+        n_out += 1
+    return out_traces[:n_out], out_points[:n_out]
+
+
+@njit(cache=True)
+def _match_optimal(locations, predicted, radius, candidates, taken):
+    """Minimum-total-distance one-to-one assignment of ``candidates`` within the same neighbourhoods (Hungarian)."""
+    n_locations = len(locations)
+    cost = np.empty((len(candidates), n_locations))
+    allowed = np.empty((len(candidates), n_locations), dtype=np.bool_)
+    for c in range(len(candidates)):
+        t = candidates[c]
+        for p in range(n_locations):
+            cost[c, p] = np.sqrt(_squared_distance(predicted[t], locations[p]))
+            allowed[c, p] = cost[c, p] <= radius[t] and not taken[p]
+    rows, cols = _assign(cost, allowed)
+    return candidates[rows], cols
+
+
+@njit(cache=True)
+def _match_one(rule, locations, predicted, radius, candidates, taken):
+    """The ``candidates``' matches by one variant's assignment ``rule``, skipping ``taken`` locations."""
+    if rule == OPTIMAL:
+        return _match_optimal(locations, predicted, radius, candidates, taken)
+    traces, points, distances = _nearest_claims(locations, predicted, radius, candidates, taken)
+    if rule == CONFLICTS:
+        return _resolve_conflicts(locations, predicted, radius, traces, points, taken)
+    keep = keep_closest(points, distances)
+    return traces[keep], points[keep]
+
+
+@njit(cache=True)
+def _match_variants(locations, predicted, radius, rules, n_traces, point_of):
+    """Fig. 3.3 for every variant's stacked traces at once; writes each trace's location into ``point_of``.
+
+    One nearest-location search serves the variants that use it; where two
+    traces of a variant claim one location, that variant's rule settles it.
+    """
+    n_locations = len(locations)
+    no_taken = np.zeros(n_locations, dtype=np.bool_)
+    everyone = np.arange(len(predicted))
+    traces, points, distances = _nearest_claims(locations, predicted, radius, everyone, no_taken)
+    n_variants = len(rules)
+    key = (traces // n_traces) * n_locations + points
+    claims = np.zeros(n_variants * n_locations, dtype=np.int64)
+    for c in range(len(key)):
+        claims[key[c]] += 1
+    has_shared = np.zeros(n_variants, dtype=np.bool_)
+    for c in range(len(key)):
+        if claims[key[c]] > 1:
+            has_shared[traces[c] // n_traces] = True
+    for v in range(n_variants):
+        if rules[v] == OPTIMAL:
+            chosen, at = _match_optimal(locations, predicted, radius, everyone[v * n_traces:(v + 1) * n_traces],
+                                        no_taken)
+            point_of[chosen] = at
+        elif rules[v] == CONFLICTS and has_shared[v]:
+            mine = (traces // n_traces) == v
+            chosen, at = _resolve_conflicts(locations, predicted, radius, traces[mine], points[mine], no_taken)
+            point_of[chosen] = at
+    # the nearest rule of Fig. 3.3, for every other variant at once: of the traces sharing a location, the closest keeps it
+    by_nearest = np.empty(len(key), dtype=np.bool_)
+    for c in range(len(key)):
+        rule = rules[traces[c] // n_traces]
+        by_nearest[c] = rule == NEAREST or (rule == CONFLICTS and not has_shared[traces[c] // n_traces])
+    keep = keep_closest(key[by_nearest], distances[by_nearest])
+    point_of[traces[by_nearest][keep]] = points[by_nearest][keep]
+
+
+@njit(cache=True)
+def _drop_stretched(point_of, locations, predicted, pairs, limits, use_only, only):
+    """Undo assignments that would stretch a rope segment (eq. 3.4), in place.
+
+    Of the two ends of a stretched segment, the one farther from its
+    prediction loses its location (it is the likelier wrong match); with
+    ``use_only``, just the traces ``only (N,)`` marks may lose theirs (the
+    other end was accepted before). ``limits`` are squared lengths.
+    """
+    suspects = np.zeros(len(point_of), dtype=np.bool_)
+    for e in range(len(pairs)):
+        a, b = pairs[e, 0], pairs[e, 1]
+        if point_of[a] < 0 or point_of[b] < 0:
+            continue
+        pa, pb = locations[point_of[a]], locations[point_of[b]]
+        if not _squared_distance(pa, pb) > limits[e]:
+            continue
+        if use_only:
+            suspects[a if only[a] else b] = True
+        else:
+            suspects[a if _squared_distance(pa, predicted[a]) >= _squared_distance(pb, predicted[b]) else b] = True
+    for t in range(len(point_of)):
+        if suspects[t]:
+            point_of[t] = -1
+
+
+@njit(cache=True)
+def _drop_unanchored(point_of, is_lost, pairs):
+    """A trace lost for long may only take a location next to a found rope neighbour, in place.
+
+    Its prediction has drifted, so a location near it is as likely another
+    lost marker; a found neighbour (checked by the stretch gate) anchors it.
+    A trace on no rope (an actor's) has no anchor and stays lost: measured on
+    the jump rope (seeds 1-3), letting actor traces re-acquire raised their
+    coverage from 75-88 % to 94-97 % but their accuracy fell to 98.5 % on one seed.
+    """
+    anchors = np.zeros(len(point_of), dtype=np.int64)
+    for e in range(len(pairs)):
+        a, b = pairs[e, 0], pairs[e, 1]
+        if point_of[b] >= 0:
+            anchors[a] += 1
+        if point_of[a] >= 0:
+            anchors[b] += 1
+    for t in range(len(point_of)):
+        if is_lost[t] and point_of[t] >= 0 and anchors[t] == 0:
+            point_of[t] = -1
+
+
+@njit(cache=True)
+def _predict(history, n_history, gap_length, order_of, table, max_coast_frames, residual, adaptive, candidates,
+             predicted):
+    """Eq. 3.1-3.2 for every trace into ``predicted (N, 3)``; with ``adaptive`` every order into ``candidates``.
+
+    A trace in a gap coasts at most at order :data:`COAST_ORDER`, and holds
+    still (order 1) after ``max_coast_frames``. With ``adaptive`` (an
+    extension of 3.4.1, where one order serves the whole session) each
+    trace uses the eligible order whose running mean squared miss
+    (``residual (S, N)``) is smallest, ties going to the higher order: every
+    order predicts alike for a still marker, and at the onset of motion the
+    higher order follows it sooner.
+    """
+    n_orders = history.shape[0]
+    for t in range(history.shape[1]):
+        limit = min(n_history[t], order_of[t] if not adaptive else n_orders)
+        if gap_length[t] > 0:
+            limit = min(limit, COAST_ORDER)
+        if gap_length[t] > max_coast_frames:
+            limit = 1
+        order = limit
+        if adaptive:
+            best = np.inf
+            for s in range(n_orders, 0, -1):
+                for k in range(3):
+                    value = 0.0
+                    for w in range(n_orders):
+                        value += table[s, w] * history[w, t, k]
+                    candidates[s - 1, t, k] = value
+                if s <= limit and residual[s - 1, t] < best:
+                    best, order = residual[s - 1, t], s
+        for k in range(3):
+            value = 0.0
+            for w in range(n_orders):
+                value += table[order, w] * history[w, t, k]
+            predicted[t, k] = value
+
+
+@njit(cache=True)
+def _update_residuals(residual, candidates, current, matched, gap_length, n_history, decay):
+    """Fold this frame's miss of every order's prediction into ``residual (S, N)``, in place.
+
+    Only traces found in this frame and the previous one count: across a gap
+    the history holds predictions, and their miss says nothing about the order.
+    """
+    for t in range(len(matched)):
+        if not matched[t] or gap_length[t] != 0:
+            continue
+        for s in range(1, len(residual) + 1):
+            if s <= n_history[t]:
+                miss = _squared_distance(candidates[s - 1, t], current[t])
+                residual[s - 1, t] = (1 - decay) * residual[s - 1, t] + decay * miss
+
+
+@njit(cache=True)
+def _structural_estimate(t, located, adjacent, across_from, across_to, seen_i, seen_j, alpha, beta, out):
+    """The ``N`` of eq. 3.10 for trace ``t`` into ``out (3,)``: where its rope's shape puts it (eq. 3.5-3.8).
+
+    For a lost marker ``i`` with an adjacent marker ``j`` on its rope, eq. 3.5
+    has only one known end, the last sighting ``k`` of ``i`` (``seen_i``, with
+    ``j`` then at ``seen_j``), so the segment length is ``||m_i^k - m_j^k||``
+    and the preliminary position is ``m_i^k`` (the motion term ``V`` enters
+    through eq. 3.10 instead). The direction (eq. 3.7) blends the way from
+    ``m_j`` now towards ``m~_i`` with the direction from ``m_j`` across to
+    the marker on ``i``'s other side (or, at a rope end, from the marker
+    beyond ``j`` to ``j``). NaN where unknown.
+    """
+    j = adjacent[t]
+    if j < 0:
+        out[:] = np.nan
+        return
+    across = np.full(3, np.nan)
+    if across_from[t] >= 0:
+        across[:] = located[across_to[t]] - located[across_from[t]]
+    midpoint_point(seen_i[t], seen_i[t], seen_j[t], seen_j[t], located[j], across, True, alpha, beta, out)
+
+
+@njit(cache=True)
+def track_frames(start, stop, positions, offsets, history, n_history, gap_length, n_temporary, residual, adaptive,
+                 order_of, table, rules, n_traces, search_radius, radius_growth, max_coast_frames, decay,
+                 pairs, limits, enabled, emit, adjacent, across_from, across_to, seen_i, seen_j, alpha, beta,
+                 source, temporary_positions, is_temporary):
+    """Label frames ``start..stop-1``, carrying the per-trace state (updated in place) from frame to frame.
+
+    State, all stacked over the ``N`` traces of every variant: ``history (S,
+    N, 3)`` (``history[w - 1]`` = location ``w`` frames ago, measured or
+    predicted in a gap), ``n_history`` rows that hold a location,
+    ``gap_length`` frames since the last match, ``n_temporary`` consecutive
+    temporary markers (3.4.5), ``residual (S, N)`` for the adaptive order,
+    and ``seen_i``/``seen_j (N, 3)`` the last sighting of each rope trace and
+    its neighbour (eq. 3.5's ``k``). ``radius_growth`` is metres per frame in
+    a gap. ``pairs (E, 2)``/``limits (E,)`` are the
+    rope segments and their squared eq. 3.4 limits (E = 0: no gate);
+    ``enabled (N,)`` marks the traces bridged through gaps by eq. 3.10.
+    Writes ``source[i]`` and, with ``emit``, ``temporary_positions[i]`` and ``is_temporary[i]``.
+    """
+    n_all = history.shape[1]
+    n_orders = history.shape[0]
+    predicted = np.empty((n_all, 3))
+    candidates = np.empty((n_orders, n_all, 3))
+    radius = np.empty(n_all)
+    current = np.empty((n_all, 3))
+    structural = np.empty(3)
+    is_lost = np.empty(n_all, dtype=np.bool_)
+    no_one = np.zeros(n_all, dtype=np.bool_)
+    gate = len(pairs) > 0
+    for i in range(start, stop):
+        lo, hi = offsets[i], offsets[i + 1]
+        locations = positions[lo:hi]
+        _predict(history, n_history, gap_length, order_of, table, max_coast_frames, residual, adaptive, candidates,
+                 predicted)
+        # the prediction drifts while a trace coasts through a gap: its neighbourhood grows
+        for t in range(n_all):
+            radius[t] = search_radius + radius_growth * min(gap_length[t], max_coast_frames)
+            is_lost[t] = gap_length[t] > max_coast_frames
+        point_of = np.full(n_all, -1, dtype=np.int64)
+        if hi > lo:
+            _match_variants(locations, predicted, radius, rules, n_traces, point_of)
+            if gate:
+                _drop_stretched(point_of, locations, predicted, pairs, limits, False, no_one)
+                _drop_unanchored(point_of, is_lost, pairs)
+        matched = point_of >= 0
+        for t in range(n_all):
+            if matched[t]:
+                current[t] = locations[point_of[t]]
+            else:
+                current[t] = np.nan
+        next_history = predicted.copy()
+        need = enabled & ~matched
+        retry = np.zeros(n_all, dtype=np.bool_)
+        located = np.empty((0, 3))  # this frame's locations where found, the predictions elsewhere
+        for t in range(n_all):
+            if not need[t]:
+                continue
+            n_temporary[t] += 1
+            # eq. 3.10 with alpha = 1 / (consecutive temporaries) is F = V on a gap's first frame,
+            # which already found nothing; blend, and search again, from the second frame on
+            if n_temporary[t] <= 1:
+                continue
+            if not len(located):
+                located = np.where(np.expand_dims(matched, 1), current, predicted)
+            weight = 1.0 / n_temporary[t]
+            _structural_estimate(t, located, adjacent, across_from, across_to, seen_i, seen_j, alpha, beta, structural)
+            for k in range(3):
+                if np.isfinite(structural[k]):
+                    next_history[t, k] = weight * predicted[t, k] + (1 - weight) * structural[k]
+            # a blend close to V would only repeat the search that failed
+            quarter = 0.25 * radius[t]
+            retry[t] = _squared_distance(next_history[t], predicted[t]) > quarter * quarter
+        if hi > lo and retry.any():
+            found_by = np.zeros(n_all, dtype=np.bool_)
+            for v in range(len(rules)):
+                block = slice(v * n_traces, (v + 1) * n_traces)
+                wanted = np.nonzero(retry[block])[0] + v * n_traces
+                if not len(wanted):
+                    continue
+                taken = np.zeros(hi - lo, dtype=np.bool_)
+                for t in range(v * n_traces, (v + 1) * n_traces):
+                    if matched[t]:
+                        taken[point_of[t]] = True
+                chosen, at = _match_one(rules[v], locations, next_history, radius, wanted, taken)
+                point_of[chosen] = at
+                found_by[chosen] = True
+            if gate:
+                _drop_stretched(point_of, locations, next_history, pairs, limits, True, found_by)
+                _drop_unanchored(point_of, is_lost, pairs)
+            for t in range(n_all):
+                if retry[t] and point_of[t] >= 0:
+                    matched[t] = True
+                    current[t] = locations[point_of[t]]
+        if emit:
+            for t in range(n_all):
+                if need[t] and not matched[t]:
+                    temporary_positions[i, t] = next_history[t]
+                    is_temporary[i, t] = True
+        # remember where each matched marker and its neighbour were (the k of eq. 3.5)
+        for t in range(n_all):
+            if matched[t]:
+                seen_i[t] = current[t]
+                if adjacent[t] >= 0:
+                    seen_j[t] = current[adjacent[t]]
+            source[i, t] = lo + point_of[t] if matched[t] else -1
+        if adaptive:
+            _update_residuals(residual, candidates, current, matched, gap_length, n_history, decay)
+        for w in range(n_orders - 1, 0, -1):
+            history[w] = history[w - 1]
+        for t in range(n_all):
+            history[0, t] = current[t] if matched[t] else next_history[t]
+            # a trace found again after a gap restarts its differences: the predicted samples
+            # in its history would give it a false velocity
+            if matched[t]:
+                n_temporary[t] = 0
+                n_history[t] = 1 if gap_length[t] > 0 else min(n_history[t] + 1, order_of[t])
+                gap_length[t] = 0
+            else:
+                n_history[t] = min(n_history[t] + 1, order_of[t])
+                gap_length[t] += 1
