@@ -450,3 +450,22 @@ def test_lockstep_variants_must_differ_only_in_order_and_rule():
     clusters_source = np.zeros((10, 1), dtype=np.int64)
     with pytest.raises(ParameterError, match="may differ only in order and assignment"):
         track_from_prefix(frames, [TrackParams(), TrackParams(search_radius=0.05)], clusters_source, np.zeros((1, 3)))
+
+
+def test_a_stretched_segment_is_resolved_by_exchanging_two_folded_neighbours_when_that_fits_the_rope():
+    from nrusd.track.frame_loop import _exchange_folded
+
+    # a straight rope 0 - 1 - 2 - 3 - 4 with 0.1 m segments, each trace predicted at its own marker;
+    # traces 2 and 3 took each other's marker (a fold passed them), so segment (1, 2) reads 0.2 m
+    locations = np.array([[0.1 * k, 1.0, 0.0] for k in range(5)] + [[0.9, 1.0, 0.0]])
+    pairs = np.array([[0, 1], [1, 2], [2, 3], [3, 4]])
+    limits = np.full(4, (1.15 * 0.1) ** 2)
+    segments_of = np.array([[0, -1], [0, 1], [1, 2], [2, 3], [3, -1]])
+    predicted = locations[:5]
+    point_of = np.array([0, 1, 3, 2, 4])
+    _exchange_folded(point_of, locations, predicted, pairs, limits, segments_of)
+    np.testing.assert_array_equal(point_of, [0, 1, 2, 3, 4])
+    # no exchange where it would stretch the neighbour's outer segment: trace 4 holds a far location
+    point_of = np.array([0, 1, 3, 2, 5])
+    _exchange_folded(point_of, locations, predicted, pairs, limits, segments_of)
+    np.testing.assert_array_equal(point_of, [0, 1, 3, 2, 5])

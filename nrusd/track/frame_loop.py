@@ -250,6 +250,47 @@ def _drop_stretched(point_of, locations, predicted, pairs, limits, use_only, onl
 
 
 @njit(cache=True)
+def _exchange_folded(point_of, locations, predicted, pairs, limits, segments_of):
+    """Exchange the locations of two rope neighbours where that unstretches a segment (eq. 3.4), in place.
+
+    Where a rope folds, a marker passes its neighbour and the two traces
+    swap (3.4.2); the swap shows only later, when the rope straightens and
+    the outer segment stretches. Of a stretched segment's two ends, the one
+    farther from its prediction (the suspect) trades locations with its
+    neighbour on the other side when that leaves the suspect's segment and
+    the neighbour's outer segment within their limits; otherwise
+    :func:`_drop_stretched` refuses the match. ``segments_of (N, 2)`` are the
+    segments (rows of ``pairs``) at each trace, -1 where none.
+    """
+    for e in range(len(pairs)):
+        a, b = pairs[e, 0], pairs[e, 1]
+        if point_of[a] < 0 or point_of[b] < 0:
+            continue
+        if not _squared_distance(locations[point_of[a]], locations[point_of[b]]) > limits[e]:
+            continue
+        miss_a = _squared_distance(locations[point_of[a]], predicted[a])
+        miss_b = _squared_distance(locations[point_of[b]], predicted[b])
+        suspect, kept = (a, b) if miss_a >= miss_b else (b, a)
+        for f in segments_of[suspect]:
+            if f < 0 or f == e:
+                continue
+            other = pairs[f, 0] if pairs[f, 1] == suspect else pairs[f, 1]
+            if point_of[other] < 0 or _squared_distance(locations[point_of[kept]], locations[point_of[other]]) > limits[e]:
+                continue
+            fits = True
+            for g in segments_of[other]:
+                if g < 0 or g == f:
+                    continue
+                beyond = pairs[g, 0] if pairs[g, 1] == other else pairs[g, 1]
+                if point_of[beyond] >= 0 and _squared_distance(locations[point_of[suspect]],
+                                                               locations[point_of[beyond]]) > limits[g]:
+                    fits = False
+            if fits:
+                point_of[suspect], point_of[other] = point_of[other], point_of[suspect]
+                break
+
+
+@njit(cache=True)
 def _drop_unanchored(point_of, is_lost, pairs):
     """A trace lost for long may only take a location next to a found rope neighbour, in place.
 
@@ -351,7 +392,7 @@ def _structural_estimate(t, located, adjacent, across_from, across_to, seen_i, s
 @njit(cache=True)
 def track_frames(start, stop, positions, offsets, history, n_history, gap_length, n_temporary, residual, adaptive,
                  order_of, table, rules, n_traces, search_radius, radius_growth, max_coast_frames, decay,
-                 pairs, limits, enabled, emit, adjacent, across_from, across_to, seen_i, seen_j, alpha, beta,
+                 pairs, limits, segments_of, enabled, emit, adjacent, across_from, across_to, seen_i, seen_j, alpha, beta,
                  source, temporary_positions, is_temporary):
     """Label frames ``start..stop-1``, carrying the per-trace state (updated in place) from frame to frame.
 
@@ -390,6 +431,7 @@ def track_frames(start, stop, positions, offsets, history, n_history, gap_length
         if hi > lo:
             _match_variants(locations, predicted, radius, rules, n_traces, point_of)
             if gate:
+                _exchange_folded(point_of, locations, predicted, pairs, limits, segments_of)
                 _drop_stretched(point_of, locations, predicted, pairs, limits, False, no_one)
                 _drop_unanchored(point_of, is_lost, pairs)
         matched = point_of >= 0

@@ -19,7 +19,9 @@ assignment among themselves, instead of giving all but the closest a gap.
 Given the rope structure (from the prefix clusters, :func:`nrusd.track.pipeline.label_ropes`),
 the second round goes beyond the seed, using only the seed's own
 assumptions: a match that would stretch a rope segment (eq. 3.4) is
-refused; a trace lost for long is found again only next to a found
+refused, unless trading locations with the suspect's neighbour on the
+other side fits the rope (two neighbours swapped as it folded, 3.4.2:
+dangling-ropes seed 12 98.8 -> 99.98 %); a trace lost for long is found again only next to a found
 neighbour; and optionally (``bridge_gaps``) a trace in a gap is searched
 for at eq. 3.10's blend of its velocity and its rope neighbours (3.4.5
 without temporary markers).
@@ -314,13 +316,17 @@ def track_from_prefix(
         # squared limits, compared with squared lengths; the pairs repeat in every variant's block
         pairs = np.concatenate([segments[0] + v * n_traces for v in range(n_variants)]).astype(np.int64)
         limits = np.tile(((1.0 + params.stretch_gate) * segments[1]) ** 2, n_variants)
+    segments_of = np.full((n_all, 2), -1, dtype=np.int64)  # the (at most two) rope segments at each trace
+    for e, (a, b) in enumerate(pairs):
+        for t in (a, b):
+            segments_of[t, int(segments_of[t, 0] >= 0)] = e
     step = max(1, (n_frames - n_prefix) // 100)
     for start in range(n_prefix, n_frames, step):
         stop = min(start + step, n_frames)
         track_frames(start, stop, frames.positions, frames.frame_offsets, history, n_history, gap_length, n_temporary,
                      residual, params.adaptive_order, order_of, weight_table(max_order), rules, n_traces,
                      params.search_radius, params.search_radius * params.gap_radius_growth, params.max_coast_frames,
-                     params.order_residual_decay, pairs, limits, temporary.enabled, emit, temporary.adjacent,
+                     params.order_residual_decay, pairs, limits, segments_of, temporary.enabled, emit, temporary.adjacent,
                      temporary.across_from, temporary.across_to, temporary.seen_i, temporary.seen_j,
                      temporary.alpha, temporary.beta, source, temporary_positions, is_temporary)
         if progress is not None and stop - start == step:
