@@ -379,11 +379,13 @@ def _contradicted(sources: np.ndarray, n_points: int) -> np.ndarray:
     split = (highest >= 0) & (lowest != highest)  # (F, M): two labelings, two locations
     contradicted = np.zeros(n_points, dtype=bool)
     contradicted[sources[present & split[None]]] = True
-    variant, frame, column = np.nonzero(present)
-    location = sources[variant, frame, column]
-    first_trace = np.full(n_points, -1, dtype=np.int64)
-    first_trace[location[::-1]] = column[::-1]  # the trace the first labeling to take it gave it to
-    contradicted[location[first_trace[location] != column]] = True
+    # the trace each labeling gives each location (a labeling takes a location at most once)
+    trace_of = np.full((len(sources), n_points), -1, dtype=np.int64)
+    columns = np.broadcast_to(np.arange(sources.shape[2]), sources.shape[1:])
+    for labeling, source in zip(trace_of, sources):
+        labeling[source[source >= 0]] = columns[source >= 0]
+    first = np.where(trace_of >= 0, trace_of, sources.shape[2]).min(axis=0)
+    contradicted |= (trace_of.max(axis=0) >= 0) & (first != trace_of.max(axis=0))
     return np.nonzero(contradicted)[0]
 
 
