@@ -48,6 +48,10 @@ def demo_steps(out: Path) -> list[tuple[str, list[str]]]:
          ["wind", o("tree_branches_traces.usd"), "-o", o("wind.usd")]),
         ("replay that wind on the particle-flow tree, with sheltering (6.3.3)",
          ["animate", o("tree.usd"), "--wind", o("wind.usd"), "-o", o("tree_animated.usd")]),
+        ("assemble the deliverable asset: ropes, skeleton, wind and animated tree, tree shape variants (usdz)",
+         ["assemble", o("ropes.usd"), o("skeleton.usd"), o("wind.usd"), o("tree_animated.usd"),
+          "--variant", f"tree=particle:{o('tree.usd')}", "--variant", f"tree=lsystem:{o('tree_lsystem.usd')}",
+          "-o", o("demo_asset.usdz")]),
         ("picture the ropes", ["preview", o("ropes.usd"), "-o", o("ropes.png"), "--frames", "100", "250", "400", "550"]),
         ("picture the skeleton", ["preview", o("skeleton.usd"), "-o", o("skeleton.png")]),
         ("picture the trees", ["preview", o("tree.usd"), "-o", o("tree.png")]),
@@ -67,7 +71,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _written_layers(out: Path) -> list[Path]:
-    return sorted(p for p in out.rglob("*") if p.suffix in (".usd", ".usda", ".usdc") and not p.name.startswith("."))
+    return sorted(p for p in out.rglob("*") if p.suffix in (".usd", ".usda", ".usdc", ".usdz") and not p.name.startswith("."))
 
 
 def run(args: argparse.Namespace) -> int:
