@@ -469,3 +469,25 @@ def test_a_stretched_segment_is_resolved_by_exchanging_two_folded_neighbours_whe
     point_of = np.array([0, 1, 3, 2, 5])
     _exchange_folded(point_of, locations, predicted, pairs, limits, segments_of)
     np.testing.assert_array_equal(point_of, [0, 1, 3, 2, 5])
+
+
+def test_star_shortcut_gives_the_hungarian_assignment_whenever_it_applies():
+    from scipy.optimize import linear_sum_assignment
+
+    from nrusd.track.frame_loop import _assign_stars
+
+    rng = np.random.default_rng(5)
+    n_applied = 0
+    for _ in range(400):
+        n_rows, n_cols = rng.integers(1, 6, size=2)
+        cost = rng.uniform(0.0, 0.04, (n_rows, n_cols))
+        allowed = rng.random((n_rows, n_cols)) < 0.3
+        stars = _assign_stars(cost, allowed)
+        if stars is None:
+            continue
+        n_applied += 1
+        big = 1.0 + float(cost[allowed].sum())
+        rows, cols = linear_sum_assignment(np.where(allowed, cost, big))
+        good = allowed[rows, cols]
+        assert sorted(zip(*stars)) == sorted(zip(rows[good], cols[good]))
+    assert n_applied > 100  # the shortcut is the common case, and was checked on it

@@ -97,11 +97,65 @@ def _nearest_claims(locations, predicted, radius, candidates, taken):
 
 
 @njit(cache=True)
+def _assign_stars(cost, allowed):
+    """The Hungarian assignment where every allowed pair has an end in no other allowed pair, else None.
+
+    Then each connected group of allowed pairs is a star: one trace (or one
+    location) and the locations (traces) only it may take. Since a
+    disallowed pair costs more than any set of allowed ones, the optimal
+    assignment holds one pair per star, its cheapest: that is the answer
+    when the cheapest is unique (the usual frame); ties are left to
+    :func:`_assign`.
+    """
+    n_rows, n_cols = cost.shape
+    row_count = np.zeros(n_rows, dtype=np.int64)
+    col_count = np.zeros(n_cols, dtype=np.int64)
+    for r in range(n_rows):
+        for c in range(n_cols):
+            if allowed[r, c]:
+                row_count[r] += 1
+                col_count[c] += 1
+    best_of_row = np.full(n_rows, -1, dtype=np.int64)  # a row's pick, as the column it takes
+    for r in range(n_rows):
+        for c in range(n_cols):
+            if not allowed[r, c]:
+                continue
+            if row_count[r] > 1 and col_count[c] > 1:
+                return None
+            centre_is_row = row_count[r] > 1
+            count = row_count[r] if centre_is_row else col_count[c]
+            if count == 1:
+                best_of_row[r] = c
+                continue
+            # the cheapest of the star's pairs wins, if nothing ties with it
+            cheapest, n_cheapest, pick = np.inf, 0, -1
+            for k in range(n_cols if centre_is_row else n_rows):
+                if not (allowed[r, k] if centre_is_row else allowed[k, c]):
+                    continue
+                value = cost[r, k] if centre_is_row else cost[k, c]
+                if value < cheapest:
+                    cheapest, n_cheapest, pick = value, 1, k
+                elif value == cheapest:
+                    n_cheapest += 1
+            if n_cheapest > 1:
+                return None
+            if centre_is_row:
+                best_of_row[r] = pick
+            elif pick == r:
+                best_of_row[r] = c
+    rows = np.nonzero(best_of_row >= 0)[0]
+    return rows, best_of_row[rows]
+
+
+@njit(cache=True)
 def _assign(cost, allowed):
     """Hungarian assignment on ``cost`` where ``allowed``; pairs outside it cost more than any allowed set.
 
     Returns the (rows, cols) of the allowed pairs chosen.
     """
+    stars = _assign_stars(cost, allowed)
+    if stars is not None:
+        return stars
     with objmode(rows="int64[:]", cols="int64[:]"):
         # a disallowed pair costs more than any set of allowed ones, so it is chosen only when forced (and then dropped)
         big = 1.0 + float(cost[allowed].sum()) if allowed.any() else 1.0
