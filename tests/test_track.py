@@ -311,6 +311,20 @@ def test_real_ropes_are_labeled_accurately(shared_data):
         assert labeling["accuracy"] >= 0.999 and labeling["recall"] >= 0.9, (name, labeling)
 
 
+def test_a_rope_trace_long_in_a_gap_beside_missing_neighbours_does_not_take_the_next_marker(shared_data):
+    from nrusd.repair.gaps import GapParams
+    from nrusd.track.pipeline import RopeParams, reconstruct_ropes
+
+    # this recording with these artifacts loses three neighbouring markers near its end; one trace,
+    # 6 frames into its gap, lies within reach of the next marker along, whose own trace is lost
+    frames = real_rope_capture(shared_data / "deform-rope" / "DLO1" / "eval" / "61.npz", 2)
+    accuracy = {}
+    for anchor in (TrackParams().anchor_after_frames, 10):
+        params = RopeParams(track=TrackParams(anchor_after_frames=anchor), gaps=GapParams(method="midpoint"))
+        accuracy[anchor] = reconstruct_ropes(frames, params).report["labeling"]["accuracy"]
+    assert accuracy[TrackParams().anchor_after_frames] == 1.0 > accuracy[10]
+
+
 # ---------------------------------------------------------------- extensions: adaptive order, U-shaped ropes
 
 

@@ -346,10 +346,13 @@ def _exchange_folded(point_of, locations, predicted, pairs, limits, segments_of)
 
 @njit(cache=True)
 def _drop_unanchored(point_of, is_lost, pairs):
-    """A trace lost for long may only take a location next to a found rope neighbour, in place.
+    """A trace in a gap for long (``is_lost``) may only take a location next to a found rope neighbour, in place.
 
     Its prediction has drifted, so a location near it is as likely another
-    lost marker; a found neighbour (checked by the stretch gate) anchors it.
+    lost marker (beyond 3.4.3's small gaps: on the real ropes a trace 6
+    frames into a gap beside two missing neighbours took the next marker
+    along, DLO1/61 seed 2 98.95 %, 100 % with the anchor; dangling-ropes seeds
+    1-12 unchanged, seed 14 98.7 -> 97.2 %); a found neighbour (checked by the stretch gate) anchors it.
     A trace on no rope (an actor's) has no anchor and stays lost: measured on
     the jump rope (seeds 1-3), letting actor traces re-acquire raised their
     coverage from 75-88 % to 94-97 % but their accuracy fell to 98.5 % on one seed.
@@ -445,7 +448,7 @@ def _structural_estimate(t, located, adjacent, across_from, across_to, seen_i, s
 
 @njit(cache=True)
 def track_frames(start, stop, positions, offsets, history, n_history, gap_length, n_temporary, residual, adaptive,
-                 order_of, table, rules, n_traces, search_radius, radius_growth, max_coast_frames, decay,
+                 order_of, table, rules, n_traces, search_radius, radius_growth, max_coast_frames, anchor_after_frames, decay,
                  pairs, limits, segments_of, enabled, emit, adjacent, across_from, across_to, seen_i, seen_j, alpha, beta,
                  source, temporary_positions, is_temporary):
     """Label frames ``start..stop-1``, carrying the per-trace state (updated in place) from frame to frame.
@@ -457,7 +460,9 @@ def track_frames(start, stop, positions, offsets, history, n_history, gap_length
     temporary markers (3.4.5), ``residual (S, N)`` for the adaptive order,
     and ``seen_i``/``seen_j (N, 3)`` the last sighting of each rope trace and
     its neighbour (eq. 3.5's ``k``). ``radius_growth`` is metres per frame in
-    a gap. ``pairs (E, 2)``/``limits (E,)`` are the
+    a gap. A rope trace in a gap for more than ``anchor_after_frames`` is
+    found again only next to a found rope neighbour; a trace on no rope is
+    not found again after ``max_coast_frames``. ``pairs (E, 2)``/``limits (E,)`` are the
     rope segments and their squared eq. 3.4 limits (E = 0: no gate);
     ``enabled (N,)`` marks the traces bridged through gaps by eq. 3.10.
     Writes ``source[i]`` and, with ``emit``, ``temporary_positions[i]`` and ``is_temporary[i]``.
@@ -480,7 +485,8 @@ def track_frames(start, stop, positions, offsets, history, n_history, gap_length
         # the prediction drifts while a trace coasts through a gap: its neighbourhood grows
         for t in range(n_all):
             radius[t] = search_radius + radius_growth * min(gap_length[t], max_coast_frames)
-            is_lost[t] = gap_length[t] > max_coast_frames
+            # a rope trace beyond the small gaps needs an anchor; one on no rope (an actor's) has none to find
+            is_lost[t] = gap_length[t] > (anchor_after_frames if segments_of[t, 0] >= 0 else max_coast_frames)
         point_of = np.full(n_all, -1, dtype=np.int64)
         if hi > lo:
             _match_variants(locations, predicted, radius, rules, n_traces, point_of)

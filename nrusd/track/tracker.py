@@ -21,7 +21,8 @@ the second round goes beyond the seed, using only the seed's own
 assumptions: a match that would stretch a rope segment (eq. 3.4) is
 refused, unless trading locations with the suspect's neighbour on the
 other side fits the rope (two neighbours swapped as it folded, 3.4.2:
-dangling-ropes seed 12 98.8 -> 99.98 %); a trace lost for long is found again only next to a found
+dangling-ropes seed 12 98.8 -> 99.98 %); a trace in a gap for longer than
+the small gaps of 3.4.3 (``anchor_after_frames``) is found again only next to a found
 neighbour; and optionally (``bridge_gaps``) a trace in a gap is searched
 for at eq. 3.10's blend of its velocity and its rope neighbours (3.4.5
 without temporary markers).
@@ -81,6 +82,11 @@ class TrackParams:
     max_coast_frames: int = field(
         default=10,  # 0.1 s at 100 Hz; beyond it a lost trace waits where it was last seen
         metadata={"help": "frames a trace in a gap keeps extrapolating its velocity before holding still"})
+    anchor_after_frames: int = field(
+        default=4,  # 3.4.3: gaps under 5 frames are small; beyond them the prediction alone is not trusted
+        metadata={"help": "frames in a gap after which a rope trace is found again only next to a found rope "
+                          "neighbour (with the rope structure; a trace on no rope is not found again after "
+                          "max_coast_frames)"})
     stationary_seconds: float = field(
         default=1.0,  # 3.4.1: "stationary for approximately one second"
         metadata={"help": "3.4.1: length of the stationary prefix, seconds"})
@@ -124,6 +130,8 @@ class TrackParams:
                 f"search_radius must be a positive length, got {self.search_radius}")
         require(np.isfinite(self.gap_radius_growth) and self.gap_radius_growth >= 0, ParameterError,
                 f"gap_radius_growth must be >= 0, got {self.gap_radius_growth}")
+        require(self.anchor_after_frames >= 0, ParameterError,
+                f"anchor_after_frames must be >= 0, got {self.anchor_after_frames}")
         require(self.max_coast_frames >= 0, ParameterError, f"max_coast_frames must be >= 0, got {self.max_coast_frames}")
         require(np.isfinite(self.stationary_seconds) and self.stationary_seconds > 0, ParameterError,
                 f"stationary_seconds must be positive, got {self.stationary_seconds}")
@@ -237,7 +245,7 @@ def _check_variants(variants: Sequence[TrackParams]) -> None:
     require(len(variants) >= 1, ParameterError, "tracking needs at least one parameter set")
     shared = [replace(v, **{name: getattr(variants[0], name) for name in VARIANT_FIELDS}) for v in variants]
     require(all(v == shared[0] for v in shared), ParameterError,
-            f"trackers run together may differ only in {' and '.join(VARIANT_FIELDS)}")
+            f"trackers run together may differ only in {', '.join(VARIANT_FIELDS)}")
 
 
 def track_from_prefix(
@@ -326,6 +334,7 @@ def track_from_prefix(
         track_frames(start, stop, frames.positions, frames.frame_offsets, history, n_history, gap_length, n_temporary,
                      residual, params.adaptive_order, order_of, weight_table(max_order), rules, n_traces,
                      params.search_radius, params.search_radius * params.gap_radius_growth, params.max_coast_frames,
+                     params.anchor_after_frames,
                      params.order_residual_decay, pairs, limits, segments_of, temporary.enabled, emit, temporary.adjacent,
                      temporary.across_from, temporary.across_to, temporary.seen_i, temporary.seen_j,
                      temporary.alpha, temporary.beta, source, temporary_positions, is_temporary)
