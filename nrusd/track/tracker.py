@@ -245,7 +245,7 @@ def _check_variants(variants: Sequence[TrackParams]) -> None:
     require(len(variants) >= 1, ParameterError, "tracking needs at least one parameter set")
     shared = [replace(v, **{name: getattr(variants[0], name) for name in VARIANT_FIELDS}) for v in variants]
     require(all(v == shared[0] for v in shared), ParameterError,
-            f"trackers run together may differ only in {', '.join(VARIANT_FIELDS)}")
+            f"trackers run together may differ only in {' and '.join(VARIANT_FIELDS)}")
 
 
 def track_from_prefix(
