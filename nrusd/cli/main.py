@@ -17,7 +17,7 @@ from nrusd.errors import NrusdError
 
 # One module per subcommand in nrusd/cli; each defines HELP, DESCRIPTION,
 # add_arguments(parser) and run(args) -> int. Order is the pipeline's order.
-SUBCOMMANDS = ["demo", "synth", "ingest", "track", "repair", "rope", "skeleton", "grow", "wind", "animate", "eval", "preview", "batch", "assemble", "check"]
+SUBCOMMANDS = ["demo", "synth", "ingest", "track", "repair", "rope", "skeleton", "grow", "wind", "animate", "eval", "preview", "batch", "bake", "assemble", "check"]
 
 
 def build_parser() -> argparse.ArgumentParser:

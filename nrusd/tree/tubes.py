@@ -68,23 +68,88 @@ class TubeMesh:
         return len(self.face_vertex_counts)
 
 
-def _parallel_frames(tangents: np.ndarray) -> np.ndarray:
-    """(K, 3) normals perpendicular to each tangent, carried along by parallel transport."""
-    first = tangents[0]
-    helper = np.array([1.0, 0.0, 0.0]) if abs(first[0]) < 0.9 else np.array([0.0, 0.0, 1.0])
-    normal = np.cross(first, helper)
-    normal /= np.linalg.norm(normal)
+def parallel_frames(tangents: np.ndarray, first_normal: np.ndarray | None = None) -> np.ndarray:
+    """Unit normals perpendicular to each tangent, carried along the K axis by parallel transport.
+
+    Each normal is the previous one projected onto the next ring plane, the
+    minimal rotation, hence no twist along the sequence. The sequence may be
+    the rings of a branch, the stations of a rope or one point's tangent over
+    time (a time-coherent start for the spatial transport, ``nrusd.deliver.bake``).
+
+    Parameters
+    ----------
+    tangents : (..., K, 3) float
+        Unit tangents; leading axes (e.g. frames) are transported independently.
+    first_normal : (..., 3) float, optional
+        Normal to start from (projected onto the first ring plane); default a
+        perpendicular of the first tangent built from a fixed helper axis.
+
+    Returns
+    -------
+    (..., K, 3) float64
+    """
+    tangents = np.asarray(tangents, dtype=np.float64)
+    first = tangents[..., 0, :]
+    # the helper must not be (nearly) parallel to the first tangent
+    helper = np.where((np.abs(first[..., :1]) < 0.9), [1.0, 0.0, 0.0], [0.0, 0.0, 1.0])
+    if first_normal is None:
+        normal = np.cross(first, helper)
+    else:
+        normal = np.broadcast_to(np.asarray(first_normal, dtype=np.float64), first.shape).copy()
+    normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
     normals = np.empty_like(tangents)
-    for index, tangent in enumerate(tangents):
-        # project the previous normal onto the new ring plane: the minimal rotation, hence no twist
-        normal = normal - np.dot(normal, tangent) * tangent
-        length = np.linalg.norm(normal)
-        if length < 1e-9:  # a 180 degree turn: any perpendicular will do
-            normal = np.cross(tangent, helper)
-            length = np.linalg.norm(normal)
+    for index in range(tangents.shape[-2]):
+        tangent = tangents[..., index, :]
+        normal = normal - np.sum(normal * tangent, axis=-1, keepdims=True) * tangent
+        length = np.linalg.norm(normal, axis=-1, keepdims=True)
+        turned = length < 1e-9  # a 180 degree turn: any perpendicular will do
+        if turned.any():
+            normal = np.where(turned, np.cross(tangent, helper), normal)
+            length = np.linalg.norm(normal, axis=-1, keepdims=True)
         normal = normal / length
-        normals[index] = normal
+        normals[..., index, :] = normal
     return normals
+
+
+def sweep_rings(centres: np.ndarray, tangents: np.ndarray, normals: np.ndarray, radii: np.ndarray,
+                n_sides: int) -> tuple[np.ndarray, np.ndarray]:
+    """Circular rings of ``n_sides`` vertices (+ the duplicated seam vertex) around a centreline (2.4.2).
+
+    Parameters
+    ----------
+    centres, tangents, normals : (..., R, 3) float
+        Ring centres (metres), unit tangents and unit normals perpendicular to them.
+    radii : (..., R) float
+        Ring radii, metres.
+    n_sides : int
+
+    Returns
+    -------
+    points : (..., R, n_sides + 1, 3) float64
+        Ring vertices; the last of each ring repeats the first (the UV seam).
+    radial : (..., R, n_sides + 1, 3) float64
+        Unit outward normals.
+    """
+    angles = 2 * np.pi * np.arange(n_sides + 1) / n_sides
+    binormal = np.cross(tangents, normals)
+    radial = (np.cos(angles)[:, None] * np.asarray(normals)[..., None, :]
+              + np.sin(angles)[:, None] * binormal[..., None, :])
+    points = np.asarray(centres)[..., None, :] + np.asarray(radii)[..., None, None] * radial
+    return points, radial
+
+
+def ring_quads(n_rings: int, n_sides: int) -> np.ndarray:
+    """((n_rings - 1) n_sides, 4) int64 quads joining consecutive rings of :func:`sweep_rings` (outward faces)."""
+    ring = np.arange(n_rings - 1)[:, None] * (n_sides + 1)
+    v0 = ring + np.arange(n_sides)[None, :]
+    return np.stack([v0, v0 + 1, v0 + n_sides + 2, v0 + n_sides + 1], axis=-1).reshape(-1, 4)
+
+
+def ring_uvs(centres: np.ndarray, n_sides: int) -> np.ndarray:
+    """(R, n_sides + 1, 2) ``u`` around the ring in [0, 1], ``v`` = arc length along the centres (metres)."""
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(centres, axis=0), axis=1))])
+    u = np.arange(n_sides + 1) / n_sides
+    return np.stack(np.broadcast_arrays(u[None, :], arc[:, None]), axis=-1)
 
 
 def _chain_rings(chain_points: np.ndarray, chain_radii: np.ndarray, n_between: int):
@@ -149,7 +214,6 @@ def sweep_tubes(
     radii = np.asarray(radii, dtype=np.float64)
     require(radii.shape == (tree.n_nodes,) and bool(np.all(np.isfinite(radii) & (radii > 0))), ParameterError,
             f"radii must be ({tree.n_nodes},) positive numbers")
-    angles = 2 * np.pi * np.arange(n_sides + 1) / n_sides  # last column repeats the first: the UV seam
     pieces = []
     offset = 0
     for chain_index, chain in enumerate(tree.branches()):
@@ -161,19 +225,12 @@ def sweep_tubes(
         if len(chain) < 2:
             continue
         centres, tangents, ring_radii, segment, fraction = _chain_rings(tree.nodes[chain], radii[chain], n_between)
-        normal = _parallel_frames(tangents)
-        binormal = np.cross(tangents, normal)
-        radial = np.cos(angles)[None, :, None] * normal[:, None] + np.sin(angles)[None, :, None] * binormal[:, None]
+        points, radial = sweep_rings(centres, tangents, parallel_frames(tangents), ring_radii, n_sides)
         n_rings = len(centres)
-        points = centres[:, None] + ring_radii[:, None, None] * radial
-        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(centres, axis=0), axis=1))])
-        uvs = np.stack(np.broadcast_arrays((angles / (2 * np.pi))[None, :], arc[:, None]), axis=-1)
+        uvs = ring_uvs(centres, n_sides)
         joints = np.stack([chain[segment], chain[segment + 1]], axis=1)
         weights = np.stack([1 - fraction, fraction], axis=1)
-        ring = np.arange(n_rings - 1)[:, None] * (n_sides + 1)
-        side = np.arange(n_sides)[None, :]
-        v0 = ring + side
-        quads = np.stack([v0, v0 + 1, v0 + n_sides + 2, v0 + n_sides + 1], axis=-1).reshape(-1, 4) + offset
+        quads = ring_quads(n_rings, n_sides) + offset
         pieces.append((
             points.reshape(-1, 3), radial.reshape(-1, 3), uvs.reshape(-1, 2),
             np.repeat(joints, n_sides + 1, axis=0), np.repeat(weights, n_sides + 1, axis=0),
