@@ -11,7 +11,7 @@ def test_demo_runs_every_step_and_every_layer_passes_check(run_cli, tmp_path):
         assert f"[{index}/{len(steps) + 1}] {title}" in stdout
     assert "pass nrusd check" in stdout
     for name in ("ropes.usd", "drop_rope.usd", "skeleton.usd", "tree.usd", "tree_lsystem.usd", "wind.usd",
-                 "tree_animated.usd", "demo_asset.usdz", "ropes.png", "tree.png", "wind.png", "tree_animated.png"):
+                 "tree_animated.usd", "demo_asset.usdz", "ropes_game.usdc", "ropes.png", "tree.png", "wind.png", "tree_animated.png"):
         assert (out / name).is_file(), name
     assert "labeling accuracy" in stdout  # the eval step scored the reconstruction against the truth
 

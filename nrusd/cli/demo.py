@@ -48,6 +48,8 @@ def demo_steps(out: Path) -> list[tuple[str, list[str]]]:
          ["wind", o("tree_branches_traces.usd"), "-o", o("wind.usd")]),
         ("replay that wind on the particle-flow tree, with sheltering (6.3.3)",
          ["animate", o("tree.usd"), "--wind", o("wind.usd"), "-o", o("tree_animated.usd")]),
+        ("bake the ropes for game engines: skinned tubes on 32-joint chains (UsdSkel)",
+         ["bake", o("ropes.usd"), "-o", o("ropes_game.usdc"), "--joints-per-rope", "32"]),
         ("assemble the deliverable asset: ropes, skeleton, wind and animated tree, tree shape variants (usdz)",
          ["assemble", o("ropes.usd"), o("skeleton.usd"), o("wind.usd"), o("tree_animated.usd"),
           "--variant", f"tree=particle:{o('tree.usd')}", "--variant", f"tree=lsystem:{o('tree_lsystem.usd')}",
