@@ -141,6 +141,7 @@ def bench_accuracy(duration: float, seeds: list[int], adaptive: bool) -> None:
     from nrusd.capture.rigs import make_scene
 
     variants = ADAPTIVE_VARIANTS if adaptive else ACCURACY_VARIANTS
+    chains = {}  # (scene, labeling) -> chain accuracy per seed
     print("scene           seed  dur  labeling            tracker acc  chain acc  rope recall  swaps left  "
           "stretched (truth not)  converged")
     for name in ("dangling-ropes", "jump-rope", "dropping-rope"):
@@ -158,6 +159,7 @@ def bench_accuracy(duration: float, seeds: list[int], adaptive: bool) -> None:
                 tracker = result.report["labeling_tracker"]["accuracy"]
                 chain, recall = rope_scores(match_source(result.traces, scene.frames), scene.frames.labels, rope_markers)
                 scores = evaluate_traces(result.traces, scene.truth, result.structure)
+                chains.setdefault((name, label), []).append(chain)
                 print(f"{name:15s} {seed:4d} {duration:4.0f}  {label:18s}  {tracker:11.5f}  {chain:9.5f}  {recall:11.4f}  "
                       f"{scores['swaps_left']:10d}  {scores['stretch']['stretched_where_truth_is_not']:21d}  "
                       f"{result.report['converged']}")
@@ -168,8 +170,19 @@ def bench_accuracy(duration: float, seeds: list[int], adaptive: bool) -> None:
             for label, options in variants.items():
                 params = RopeParams(track=TrackParams(**options), gaps=GapParams(method="midpoint"))
                 chain = reconstruct_ropes(frames, params).report["labeling"]
+                chains.setdefault(("real ropes", label), []).append(chain["accuracy"])
                 print(f"real {path.parent.parent.name}/{path.name:7s} seed {seed} {label:18s}: chain accuracy "
                       f"{chain['accuracy']:.5f} recall {chain['recall']:.4f}")
+
+
+    for (name, label), values in chains.items():
+        target = TARGETS.get(name, 0.99)
+        print(f"summary {name:15s} {label:18s}: chain accuracy mean {np.mean(values):.5f} min {np.min(values):.5f}, "
+              f"{sum(v >= target for v in values)} of {len(values)} >= {target:.1%}")
+
+
+# issue 3's labeling accuracy targets: dangling ropes 99.9 %, the jump rope with an actor and real ropes 99 %
+TARGETS = {"dangling-ropes": 0.999}
 
 
 def bench_failure() -> None:
