@@ -385,6 +385,20 @@ def test_jump_rope_structure_is_the_true_rope_order():
     assert list(found) in (list(truth), list(truth[::-1]))
 
 
+def test_lost_jump_rope_traces_are_found_again_only_between_found_neighbours():
+    from nrusd.capture.rigs import make_scene
+
+    # seed 6: a rope trace lost at 10 m/s was found again on the marker two places along the U-shaped
+    # rope (its chord passes the stretch gate) with one neighbour found: 91.8 % before both were required
+    scene = make_scene("jump-rope", seed=6, duration=10.0)
+    rope = np.nonzero(scene.rope_of_trace >= 0)[0]
+    rest = scene.truth.positions[0][rope]
+    selection = RopeSelection(region=tuple(rest.min(0) - 0.05) + tuple(rest.max(0) + 0.05))
+    separated = track_rope_and_actor(scene.frames, TrackParams(stationary_seconds=scene.stationary_frames / scene.rate),
+                                     selection)
+    assert score_labeling(separated.rope.source, scene.frames.labels).accuracy >= 0.99
+
+
 def test_frame_search_finds_the_nearest_free_location_within_the_radius_as_a_kd_tree_does():
     from scipy.spatial import cKDTree
 

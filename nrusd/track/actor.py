@@ -147,7 +147,9 @@ def track_rope_and_actor(
     runs = track_from_prefix(work, params.consensus_variants(), clusters.source, clusters.means,
                              temporary=StructuralEstimate(structure, clusters.n_traces, *direction_weights,
                                                           emit_temporary=True),
-                             segments=structure.segments(), progress=progress)
+                             # among an actor's markers a lost rope trace finds look-alikes everywhere: found again
+                             # only between two found neighbours (jump rope seeds 1-12: 9 -> 11 of 12 >= 99 %)
+                             segments=structure.segments(), anchor_both_sides=True, progress=progress)
     source, temporary, is_temporary = runs[0]
     disputed = np.zeros(0, dtype=np.int64)
     if len(runs) > 1:

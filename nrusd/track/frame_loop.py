@@ -345,17 +345,19 @@ def _exchange_folded(point_of, locations, predicted, pairs, limits, segments_of)
 
 
 @njit(cache=True)
-def _drop_unanchored(point_of, is_lost, pairs):
-    """A trace in a gap for long (``is_lost``) may only take a location next to a found rope neighbour, in place.
+def _drop_unanchored(point_of, is_lost, pairs, anchors_needed):
+    """A trace in a gap for long (``is_lost``) may only take a location next to found rope neighbours, in place.
 
     Its prediction has drifted, so a location near it is as likely another
-    lost marker (beyond 3.4.3's small gaps: on the real ropes a trace 6
+    lost marker; found neighbours (checked by the stretch gate) anchor it,
+    at least one and ``anchors_needed (N,)`` of them. Beyond 3.4.3's small
+    gaps (``TrackParams.anchor_after_frames``): on the real ropes a trace 6
     frames into a gap beside two missing neighbours took the next marker
-    along, DLO1/61 seed 2 98.95 %, 100 % with the anchor; dangling-ropes seeds
-    1-12 unchanged, seed 14 98.7 -> 97.2 %); a found neighbour (checked by the stretch gate) anchors it.
-    A trace on no rope (an actor's) has no anchor and stays lost: measured on
-    the jump rope (seeds 1-3), letting actor traces re-acquire raised their
-    coverage from 75-88 % to 94-97 % but their accuracy fell to 98.5 % on one seed.
+    along (DLO1/61 seed 2 98.95 %, 100 % with the anchor; dangling-ropes
+    seeds 1-12 unchanged, seed 14 98.7 -> 97.2 %). A trace on no rope (an
+    actor's) has no anchor and stays lost: measured on the jump rope (seeds
+    1-3), letting actor traces re-acquire raised their coverage from 75-88 %
+    to 94-97 % but their accuracy fell to 98.5 % on one seed.
     """
     anchors = np.zeros(len(point_of), dtype=np.int64)
     for e in range(len(pairs)):
@@ -365,7 +367,7 @@ def _drop_unanchored(point_of, is_lost, pairs):
         if point_of[a] >= 0:
             anchors[b] += 1
     for t in range(len(point_of)):
-        if is_lost[t] and point_of[t] >= 0 and anchors[t] == 0:
+        if is_lost[t] and point_of[t] >= 0 and anchors[t] < max(anchors_needed[t], 1):
             point_of[t] = -1
 
 
@@ -449,7 +451,7 @@ def _structural_estimate(t, located, adjacent, across_from, across_to, seen_i, s
 @njit(cache=True)
 def track_frames(start, stop, positions, offsets, history, n_history, gap_length, n_temporary, residual, adaptive,
                  order_of, table, rules, n_traces, search_radius, radius_growth, max_coast_frames, anchor_after_frames, decay,
-                 pairs, limits, segments_of, enabled, emit, adjacent, across_from, across_to, seen_i, seen_j, alpha, beta,
+                 pairs, limits, segments_of, anchors_needed, enabled, emit, adjacent, across_from, across_to, seen_i, seen_j, alpha, beta,
                  source, temporary_positions, is_temporary):
     """Label frames ``start..stop-1``, carrying the per-trace state (updated in place) from frame to frame.
 
@@ -463,7 +465,8 @@ def track_frames(start, stop, positions, offsets, history, n_history, gap_length
     a gap. A rope trace in a gap for more than ``anchor_after_frames`` is
     found again only next to a found rope neighbour; a trace on no rope is
     not found again after ``max_coast_frames``. ``pairs (E, 2)``/``limits (E,)`` are the
-    rope segments and their squared eq. 3.4 limits (E = 0: no gate);
+    rope segments and their squared eq. 3.4 limits (E = 0: no gate),
+    ``anchors_needed (N,)`` the found neighbours a lost rope trace needs;
     ``enabled (N,)`` marks the traces bridged through gaps by eq. 3.10.
     Writes ``source[i]`` and, with ``emit``, ``temporary_positions[i]`` and ``is_temporary[i]``.
     """
@@ -493,7 +496,7 @@ def track_frames(start, stop, positions, offsets, history, n_history, gap_length
             if gate:
                 _exchange_folded(point_of, locations, predicted, pairs, limits, segments_of)
                 _drop_stretched(point_of, locations, predicted, pairs, limits, False, no_one)
-                _drop_unanchored(point_of, is_lost, pairs)
+                _drop_unanchored(point_of, is_lost, pairs, anchors_needed)
         matched = point_of >= 0
         for t in range(n_all):
             if matched[t]:
@@ -538,7 +541,7 @@ def track_frames(start, stop, positions, offsets, history, n_history, gap_length
                 found_by[chosen] = True
             if gate:
                 _drop_stretched(point_of, locations, next_history, pairs, limits, True, found_by)
-                _drop_unanchored(point_of, is_lost, pairs)
+                _drop_unanchored(point_of, is_lost, pairs, anchors_needed)
             for t in range(n_all):
                 if retry[t] and point_of[t] >= 0:
                     matched[t] = True

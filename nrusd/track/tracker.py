@@ -256,6 +256,7 @@ def track_from_prefix(
     *,
     temporary: StructuralEstimate | None = None,
     segments: tuple[np.ndarray, np.ndarray] | None = None,
+    anchor_both_sides: bool = False,
     progress: Callable[[int], None] | None = None,
 ) -> list[tuple[np.ndarray, np.ndarray | None, np.ndarray | None]]:
     """Label every frame after the prefix by forward-differencing prediction (second round, 3.4.1).
@@ -286,6 +287,9 @@ def track_from_prefix(
         Rope segments as trace-column pairs and their rest lengths, metres;
         a match that would stretch one beyond ``1 + stretch_gate`` times
         its rest length (eq. 3.4) is refused.
+    anchor_both_sides : bool
+        A rope trace found again after ``anchor_after_frames`` needs both
+        rope neighbours found (one at a rope end), not just one.
     progress : callable, optional
         Called with the number of frames done since the last call.
 
@@ -328,6 +332,8 @@ def track_from_prefix(
     for e, (a, b) in enumerate(pairs):
         for t in (a, b):
             segments_of[t, int(segments_of[t, 0] >= 0)] = e
+    n_segments = (segments_of >= 0).sum(axis=1)
+    anchors_needed = n_segments if anchor_both_sides else np.minimum(n_segments, 1)
     step = max(1, (n_frames - n_prefix) // 100)
     for start in range(n_prefix, n_frames, step):
         stop = min(start + step, n_frames)
@@ -335,7 +341,7 @@ def track_from_prefix(
                      residual, params.adaptive_order, order_of, weight_table(max_order), rules, n_traces,
                      params.search_radius, params.search_radius * params.gap_radius_growth, params.max_coast_frames,
                      params.anchor_after_frames,
-                     params.order_residual_decay, pairs, limits, segments_of, temporary.enabled, emit, temporary.adjacent,
+                     params.order_residual_decay, pairs, limits, segments_of, anchors_needed, temporary.enabled, emit, temporary.adjacent,
                      temporary.across_from, temporary.across_to, temporary.seen_i, temporary.seen_j,
                      temporary.alpha, temporary.beta, source, temporary_positions, is_temporary)
         if progress is not None and stop - start == step:
