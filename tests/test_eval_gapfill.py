@@ -44,6 +44,15 @@ def test_every_filler_fills_the_same_gaps_and_ours_wins_on_long_gaps(rope_data):
     assert means["ours"] == min(means.values())
 
 
+def test_ours_beats_every_peer_on_short_gaps_where_the_spline_is_strongest(rope_data):
+    # 5-13 frames of smooth swinging: the marker's own cubic spline is all but exact, and the structural
+    # estimates are not -- the blend must still come out below every peer, the spline included
+    gaps = random_gaps(rope_data, 30, min_length=5, max_length=13, seed=4)
+    errors = gap_errors(rope_data, gaps, standard_fillers(include_optional=False))
+    means = band_means(gaps, errors, 5, 14)
+    assert means["ours"] < min(value for name, value in means.items() if name != "ours")
+
+
 def test_csv_and_png_of_error_against_gap_length(rope_data, tmp_path):
     gaps = random_gaps(rope_data, 30, seed=2)
     errors = gap_errors(rope_data, gaps, {"ours": standard_fillers(False)["ours"], "linear": standard_fillers(False)["linear"]})
@@ -77,3 +86,9 @@ def test_real_ropes_gap_filling_beats_linear_twofold(shared_data):
     means = band_means(gaps, errors, 20, 101)
     assert means["ours"] < 0.5 * means["linear"]
     assert means["ours"] < min(means["spline"], means["pattern"])
+    # short gaps, where the spline is the peer to beat; measurement noise here makes its quintic cousin a poor
+    # guess, which the probes must notice
+    gaps = random_gaps(data, 30, min_length=5, max_length=13, seed=1)
+    errors = gap_errors(data, gaps, {name: fillers[name] for name in ("ours", "spline")})
+    means = band_means(gaps, errors, 5, 14)
+    assert means["ours"] < 0.9 * means["spline"]

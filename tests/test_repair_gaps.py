@@ -3,10 +3,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy.interpolate import CubicSpline
+from scipy.interpolate import CubicSpline, make_interp_spline
 from test_repair_stretch import make_swinging_ropes
 
 from nrusd.capture.model import LabeledTraces, Provenance
+from nrusd.capture.rigs import ArtifactParams, make_scene
 from nrusd.errors import ParameterError
 from nrusd.repair.gaps import (
     SPLINE_KNOTS,
@@ -14,11 +15,14 @@ from nrusd.repair.gaps import (
     _GapFiller,
     _rotate_by_triangles,
     _spline_weights,
+    blend_by_probes,
     fill_gaps,
     find_gaps,
+    fit_neighbour_share,
     midpoint_estimate,
     order_gaps,
 )
+from nrusd.rope.structure import RopeStructure
 from nrusd.repair.stretch import is_stretched
 
 
@@ -174,22 +178,32 @@ def test_bad_gap_parameters_name_the_parameter(changes):
         GapParams(**changes)
 
 
-@pytest.mark.parametrize("known", [(-1, 6), (-2, -1, 6), (-2, -1, 6, 7), (-1, 6, 7), tuple(range(-9, 0)) + tuple(range(6, 15))])
-def test_spline_weights_reproduce_scipys_not_a_knot_cubic_spline(known):
-    # up to four points the weights are Lagrange's, beyond they come from a B-spline fit: both must be CubicSpline
+@pytest.mark.parametrize("degree", [3, 5])
+@pytest.mark.parametrize("known", [(-1, 6), (-2, -1, 6), (-2, -1, 6, 7), (-1, 6, 7), (-3, -2, -1, 6, 7, 8),
+                                   tuple(range(-9, 0)) + tuple(range(6, 15))])
+def test_spline_weights_reproduce_scipys_not_a_knot_splines(known, degree):
+    # through up to degree + 1 points the weights are Lagrange's, beyond they come from a B-spline fit: both must be
+    # scipy's not-a-knot spline of that degree (CubicSpline for the cubic)
     values = np.random.default_rng(1).normal(size=(len(known), 5))
-    expected = CubicSpline(np.array(known, float), values, axis=0)(np.arange(6.0))
-    np.testing.assert_allclose(_spline_weights(known, 6) @ values, expected, rtol=0, atol=1e-12)
+    x = np.array(known, float)
+    if len(known) <= degree + 1:
+        expected = np.polynomial.polynomial.polyval(np.arange(6.0), np.polynomial.polynomial.polyfit(x, values, len(x) - 1)).T
+    else:
+        expected = make_interp_spline(x, values, k=degree)(np.arange(6.0))
+    if degree == 3:
+        np.testing.assert_allclose(CubicSpline(x, values, axis=0)(np.arange(6.0)), expected, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(_spline_weights(known, 6, degree) @ values, expected, rtol=0, atol=1e-9)
 
 
-def test_spline_knots_far_from_a_gap_do_not_matter():
+@pytest.mark.parametrize("degree, tolerance", [(3, 1e-9), (5, 1e-5)])
+def test_spline_knots_far_from_a_gap_do_not_matter(degree, tolerance):
     # the reason held splines keep only SPLINE_KNOTS known frames on each side of a gap
     frames = np.r_[-120:0, 30:150]
     values = np.sin(frames / 7.0)[:, None] * np.array([[1.0, 0.3, -0.5]]) + 0.01 * np.random.default_rng(2).normal(size=(240, 3))
-    full = CubicSpline(frames, values, axis=0)(np.arange(30.0))
+    full = make_interp_spline(frames, values, k=degree)(np.arange(30.0))
     near = np.abs(frames - np.where(frames < 0, -1, 30)) < SPLINE_KNOTS
-    truncated = _spline_weights(tuple(frames[near].tolist()), 30) @ values[near]
-    np.testing.assert_allclose(truncated, full, rtol=0, atol=1e-9)
+    truncated = _spline_weights(tuple(frames[near].tolist()), 30, degree) @ values[near]
+    np.testing.assert_allclose(truncated, full, rtol=0, atol=tolerance)
 
 
 def test_closed_form_rigid_fit_is_kabschs_svd_solution():
@@ -216,3 +230,112 @@ def test_batched_gaps_fill_as_one_after_the_other(ropes, later, monkeypatch):
     monkeypatch.setattr(_GapFiller, "read_span", lambda self, length: holey.n_frames)  # every gap sees every other
     in_turn = fill_gaps(holey, structure)
     np.testing.assert_allclose(batched.positions, in_turn.positions, rtol=0, atol=1e-12)
+
+
+def probe_set(errors: dict[str, np.ndarray], n_probes: int = 6) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Estimates that miss the truth (zero) by ``errors[name] (L,)`` metres along x, at the gap and at every probe."""
+    found = {name: np.zeros((1 + n_probes, len(e), 3)) for name, e in errors.items()}
+    for name, e in errors.items():
+        found[name][..., 0] = e
+    return found, np.zeros((1 + n_probes, len(next(iter(errors.values()))), 3))
+
+
+def test_blend_follows_the_better_estimate_frame_by_frame():
+    # the spline all but exact at the gap's ends and worst in the middle, the rope's constraints the other way
+    # round: per-frame weights beat both, where one weight per gap would have to compromise
+    length = 21
+    u = (np.arange(length) + 1) / (length + 1)
+    spline = 0.02 * u * (1 - u) * 4
+    neighbour = np.full(length, 0.01)
+    found, truth = probe_set({"spline": spline, "neighbour": neighbour})
+    blended = np.abs(blend_by_probes(found, truth)[:, 0])
+    assert np.all(blended <= 1.1 * np.minimum(spline, neighbour))
+    assert blended.mean() < min(spline.mean(), neighbour.mean())
+    # both ends follow the spline, the middle the constraints
+    assert blended[0] == pytest.approx(spline[0], rel=0.05) and blended[length // 2] == pytest.approx(0.01, rel=0.1)
+    # the error of an interpolant depends on the distance to the nearest end, so both halves are weighed alike
+    np.testing.assert_allclose(blended, blended[::-1], rtol=1e-12)
+
+
+def test_blend_ignores_an_estimate_that_cannot_fill_the_gap_and_probes_it_cannot_fill():
+    found, truth = probe_set({"spline": np.full(10, 0.004), "neighbour": np.full(10, 0.001), "rigid": np.full(10, 0.0)})
+    found["rigid"][0] = np.nan  # not possible at the gap: exact on the probes, but left out
+    found["neighbour"][3] = np.nan  # a probe that not every remaining estimate fills does not count
+    truth[3] = 1.0
+    blended = blend_by_probes(found, truth)
+    assert np.isfinite(blended).all()
+    weight = 1 / (1 + (1 / 4) ** 4)  # the inverse 4th power of the errors, normalised
+    np.testing.assert_allclose(blended[:, 0], weight * 0.001 + (1 - weight) * 0.004, rtol=1e-9)
+    # without any probe, the neighbour estimate alone
+    found, truth = probe_set({"spline": np.full(10, 0.004), "neighbour": np.full(10, 0.001)}, n_probes=0)
+    np.testing.assert_array_equal(blend_by_probes(found, truth), found["neighbour"][0])
+
+
+def test_neighbour_share_is_the_probes_least_squares_fit_left_one_out():
+    rng = np.random.default_rng(5)
+    n_probes, length = 6, 12
+    spline = rng.normal(size=(1 + n_probes, length, 3))
+    correction = rng.normal(size=(1 + n_probes, length, 3))
+    truth = spline + 0.3 * correction  # the marker misses by 0.3 of its neighbours' mean residual, everywhere
+    np.testing.assert_allclose(fit_neighbour_share(spline, spline + correction, truth), truth, atol=1e-12)
+    # with noise, probe p gets the least-squares share of the other probes, the gap that of all of them
+    truth = spline + 0.3 * correction + 0.5 * rng.normal(size=spline.shape)
+    shared = fit_neighbour_share(spline, spline + correction, truth)
+    miss, corr = (truth - spline)[1:].reshape(n_probes, -1), correction[1:].reshape(n_probes, -1)
+    share = (miss * corr).sum() / (corr * corr).sum()
+    np.testing.assert_allclose(shared[0], spline[0] + share * correction[0], atol=1e-12)
+    for p in range(n_probes):
+        others = np.arange(n_probes) != p
+        loo = (miss[others] * corr[others]).sum() / (corr[others] ** 2).sum()
+        np.testing.assert_allclose(shared[1 + p], spline[1 + p] + loo * correction[1 + p], atol=1e-12)
+    # a correction that points away from the truth gets no share, one that undershoots at most all of it
+    np.testing.assert_allclose(fit_neighbour_share(spline, spline + correction, spline - correction), spline, atol=1e-12)
+    np.testing.assert_allclose(fit_neighbour_share(spline, spline + correction, spline + 2 * correction),
+                               spline + correction, atol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def struck_ropes():
+    """Five dangling ropes hit by sweeps of a stick (3.5, Fig. 3.9c): the rig's truth, no artifacts."""
+    scene = make_scene("dangling-ropes", seed=21, duration=4.0, artifacts=ArtifactParams.none())
+    columns = np.concatenate(scene.structure.ropes)
+    remap = np.zeros(scene.truth.n_markers, dtype=np.int64)
+    remap[columns] = np.arange(len(columns))
+    structure = RopeStructure(tuple(remap[rope] for rope in scene.structure.ropes), scene.structure.rest_lengths)
+    truth = LabeledTraces.from_positions(scene.truth.positions[:, columns], scene.truth.meta)
+    return truth, structure
+
+
+def test_short_gaps_in_struck_ropes_beat_the_markers_own_cubic_spline(struck_ropes):
+    # the spline peer's best ground: gaps of 5-12 frames, where stick hits bend one rope marker but not its
+    # neighbours, so the rope's constraints mislead -- the blend must still do better than the spline alone
+    truth, structure = struck_ropes
+    rng = np.random.default_rng(0)
+    moving = 150  # the stationary prefix (3.4.1) is trivial for every filler
+    ours, spline = [], []
+    for _ in range(48):
+        length = int(rng.integers(5, 13))
+        column, start = int(rng.integers(truth.n_markers)), int(rng.integers(moving, truth.n_frames - length - 1))
+        holey = cut(truth, (column, start, start + length))
+        filled = fill_gaps(holey, structure)
+        assert (filled.provenance[start : start + length, column] == Provenance.MIDPOINT).all()
+        ours.append(gap_error(filled, truth, column, start, start + length))
+        known = holey.present[:, column]
+        frames = np.nonzero(known)[0]
+        guess = CubicSpline(frames, holey.positions[frames, column], axis=0)(np.arange(start, start + length))
+        spline.append(float(np.linalg.norm(guess - truth.positions[start : start + length, column], axis=-1).mean()))
+    assert np.mean(ours) < 0.95 * np.mean(spline)
+
+
+def test_quintic_spline_wins_short_gaps_in_smooth_motion_and_is_not_made_at_a_takes_start(ropes):
+    truth, structure = ropes
+    filler = _GapFiller(cut(truth, (2, 200, 208), (3, 1, 41)), structure, GapParams())
+    found = filler.spline_estimates(np.array([2, 3]), np.array([200, 1]), 8)
+    errors = {name: np.linalg.norm(found[name][0] - truth.positions[200:208, 2], axis=-1).mean() for name in ("spline", "quintic")}
+    assert errors["quintic"] < 0.5 * errors["spline"]  # acceleration continuity pays in smooth swinging
+    # one known sample before a gap at the start of a take: the quintic would extrapolate, so it is not made
+    found = filler.spline_estimates(np.array([3]), np.array([1]), 40)
+    assert np.isnan(found["quintic"]).all() and np.isfinite(found["spline"]).all()
+    filled = fill_gaps(cut(truth, (3, 1, 41)), structure)
+    assert (filled.provenance[1:41, 3] == Provenance.MIDPOINT).all()
+    assert gap_error(filled, truth, 3, 1, 41) < 0.5 * linear_error(truth, 3, 1, 41)

@@ -89,6 +89,11 @@ def summarize(label: str, gaps: np.ndarray, errors: dict[str, np.ndarray]) -> No
     peers = [name for name in names if name not in ("ours", "midpoint")]
     losing = [int(L) for i, L in enumerate(lengths_) if any(means["ours"][i] >= means[p][i] for p in peers)]
     print(f"gap lengths where a peer's mean error is not above ours: {losing or 'none'}")
+    # the margin that matters is per length: ours over the best peer at that length, tightest first
+    best = np.stack([means[p] for p in peers]).argmin(axis=0)
+    margin = means["ours"] / np.stack([means[p] for p in peers]).min(axis=0)
+    tightest = ", ".join(f"{int(lengths_[i])} frames {margin[i]:.3f} ({peers[best[i]]})" for i in np.argsort(margin)[::-1][:3])
+    print(f"tightest lengths, ours / best peer: {tightest}")
 
 
 def main(argv: list[str] | None = None) -> int:

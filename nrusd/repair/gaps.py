@@ -23,14 +23,16 @@ from neighbouring markers on the same rope, in one of two ways:
     neighbours' own rotation (parallel transport, a per-frame eq. 3.7
     direction); (b) the recursive midpoint displacement above; (c) the
     marker's own cubic spline (velocity continuity), plain and corrected by
-    its neighbours' spline residuals over the same frames; (d) the rope's
-    joint motion (principal components, :func:`pca_fill`); (e) the three
-    nearest markers as a local rigid body (Kabsch). Which to trust is
-    measured on the data: the same frames are held back in the nearest
-    neighbouring traces, and same-length stretches nearby in the trace
-    itself, every estimate fills those probe gaps, and the estimates are
-    blended by the inverse 4th power of their mean probe error. Filled
-    samples are then kept within the stretch limit of eq. 3.4.
+    a share of its neighbours' spline residuals over the same frames, and
+    its quintic spline (acceleration continuity too); (d) the rope's joint
+    motion (principal components, :func:`pca_fill`); (e) the three nearest
+    markers as a local rigid body (Kabsch). Which to trust is measured on
+    the data: the same frames are held back in the nearest neighbouring
+    traces, and same-length stretches nearby in the trace itself, every
+    estimate fills those probe gaps, and the estimates are blended frame by
+    frame by the inverse 4th power of their mean probe error at that
+    distance from the gap's ends (:func:`blend_by_probes`). Filled samples
+    are then kept within the stretch limit of eq. 3.4.
 
 Gap sessions are handled in the dissertation's order: shorter gaps first,
 among equal lengths traces with a smaller range of motion first; a filled gap
@@ -208,7 +210,8 @@ def midpoint_point(m_i_start, m_i_end, m_j_start, m_j_end, m_j_mid, neighbour_di
 
 
 # cubic-spline influence decays by 2 - sqrt(3) ~ 0.27 per knot, so knots beyond this many on each side of a
-# gap move the spline inside it by less than 1e-11 of the data's range: they are left out of the fit
+# gap move the spline inside it by less than 1e-11 of the data's range: they are left out of the fit (the
+# quintic's decays by ~0.43 per knot: under 1e-6 of the range, far below any capture's noise)
 SPLINE_KNOTS = 20
 
 
@@ -222,26 +225,26 @@ def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 @lru_cache(maxsize=4096)
-def _spline_weights(known: tuple[int, ...], length: int) -> np.ndarray:
-    """(length, n) weights: the not-a-knot cubic spline through frames ``known``, at frames ``0..length-1``.
+def _spline_weights(known: tuple[int, ...], length: int, degree: int = 3) -> np.ndarray:
+    """(length, n) weights: the not-a-knot spline of odd ``degree`` through frames ``known``, at frames ``0..length-1``.
 
     The spline is linear in the known values, so it is applied as a matrix to
     any number of columns; a layout of known frames recurs from gap to gap,
-    hence the cache. Through at most four points that spline is the single
-    polynomial through them (scipy draws a line through 2 and a parabola
-    through 3; not-a-knot joins all pieces of a 4-point cubic into one), so
-    its weights are Lagrange's, without building a spline.
+    hence the cache. Through at most ``degree + 1`` points that spline is the
+    single polynomial through them (scipy draws a line through 2 and a
+    parabola through 3 points; not-a-knot joins all pieces of a 4-point cubic
+    into one), so its weights are Lagrange's, without building a spline.
     """
     x = np.asarray(known, dtype=np.float64)
     t = np.arange(length, dtype=np.float64)
-    if len(x) <= 4:
+    if len(x) <= degree + 1:
         span = x[:, None] - x[None, :]  # (n, n): x_j - x_i
         np.fill_diagonal(span, 1.0)
         factors = (t[:, None, None] - x[None, None, :]) / span[None]  # (length, j, i): (t - x_i) / (x_j - x_i)
         factors[:, np.arange(len(x)), np.arange(len(x))] = 1.0
         weights = factors.prod(axis=-1)
     else:
-        weights = make_interp_spline(x, np.eye(len(x)), k=3)(t)  # not-a-knot by default, as CubicSpline
+        weights = make_interp_spline(x, np.eye(len(x)), k=degree)(t)  # not-a-knot by default, as CubicSpline
     weights.flags.writeable = False
     return weights
 
@@ -360,6 +363,92 @@ def _rotate_by_triangles(reference: np.ndarray, current: np.ndarray, vectors: np
     across = d * u[..., 0] + sign * c * u[..., 1]
     return (along[..., None] * cur_axes[..., 0, :] + across[..., None] * cur_axes[..., 1, :]
             + (sign * _dot(ref_normal, vectors))[..., None] * cur_normal)
+
+
+# the blend's sharpness: weights go with the inverse 4th power of the probe error, nearly a choice of the
+# best estimate where one is clearly better, an even mix where they tie
+BLEND_POWER = 4
+
+
+def fit_neighbour_share(spline: np.ndarray, corrected: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """The spline corrected by the share of its neighbours' residuals that the probes support.
+
+    ``corrected - spline`` is the mean spline residual of the marker's
+    neighbours over the gap's frames (:meth:`_GapFiller.spline_estimates`):
+    where the rope moves as one, the marker's own spline misses by about as
+    much; where a neighbour is struck or bent on its own (a stick hit a
+    marker away), not at all. The share ``beta`` in [0, 1] is the least-squares
+    coefficient of the marker's own spline error on that correction, over
+    the probe gaps (rows 1..P), where the truth is known. Each probe gets the
+    share fitted on the other probes (leave one out), so its error measures
+    the estimate fairly against the others in :func:`blend_by_probes`.
+
+    Parameters
+    ----------
+    spline, corrected : (1 + P, L, 3) float
+        Row 0 the gap, rows 1..P its probe gaps; metres, NaN rows where not possible.
+    truth : (1 + P, L, 3) float
+        The probes' true positions (row 0 is not read).
+
+    Returns
+    -------
+    (1 + P, L, 3) float
+        ``spline + beta (corrected - spline)``: the gap with the share fitted
+        on all usable probes, each probe with the share fitted on the others.
+    """
+    correction = corrected - spline
+    usable = ~np.isnan(correction[1:]).any(axis=(1, 2)) & ~np.isnan(spline[1:] - truth[1:]).any(axis=(1, 2))
+    correction_probes = np.where(usable[:, None, None], correction[1:], 0.0)
+    miss = np.where(usable[:, None, None], truth[1:] - spline[1:], 0.0)
+    covariance = np.einsum("pli,pli->p", miss, correction_probes)  # (P,) per probe, summed below
+    power = np.einsum("pli,pli->p", correction_probes, correction_probes)
+    with np.errstate(invalid="ignore", divide="ignore"):  # no usable probe or no correction: no share
+        shares = np.r_[covariance.sum(), covariance.sum() - covariance] / np.r_[power.sum(), power.sum() - power]
+    shares = np.clip(np.nan_to_num(shares, nan=0.0, posinf=0.0, neginf=0.0), 0.0, 1.0)
+    return spline + shares[:, None, None] * correction
+
+
+def blend_by_probes(found: dict[str, np.ndarray], truth: np.ndarray) -> np.ndarray:
+    """One large gap's estimates blended frame by frame by their errors on its probe gaps (3.6).
+
+    Each estimate's error on the probes is taken at each frame of the gap,
+    averaged over the probes and over the frame and its mirror image about
+    the gap's middle: an interpolant's error depends on how far a frame is
+    from the nearest known end, not on the direction of time. A per-gap
+    weight must compromise between the ends, where the marker's own spline
+    is all but exact (velocity continuity, 3.6), and the middle, where the
+    rope's constraints know more; per-frame weights need not. Weights go with
+    the inverse :data:`BLEND_POWER` power of those errors. The spline
+    corrected by its neighbours enters with the share of the correction its
+    probes support (:func:`fit_neighbour_share`).
+
+    Parameters
+    ----------
+    found : dict of str to (1 + P, L, 3) float
+        Every estimate (:meth:`_GapFiller.estimates`): row 0 the gap, rows
+        1..P its probe gaps; metres, a NaN row where an estimate is not possible.
+        Must hold ``"spline"``; ``"spline+neighbours"`` is refitted if present.
+    truth : (1 + P, L, 3) float
+        The probes' true positions (row 0 is not read).
+
+    Returns
+    -------
+    (L, 3) float64
+        The blend; with no probe every estimate could fill, the first
+        possible of the neighbour, midpoint and spline estimates alone.
+    """
+    found = dict(found)
+    if "spline+neighbours" in found:
+        found["spline+neighbours"] = fit_neighbour_share(found["spline"], found["spline+neighbours"], truth)
+    names = [name for name, estimate in found.items() if not np.isnan(estimate[0]).any()]
+    stacked = np.stack([found[name] for name in names])  # (E, 1 + P, L, 3)
+    probes = 1 + np.nonzero(~np.isnan(stacked[:, 1:]).any(axis=(0, 2, 3)))[0]  # a probe counts when all could fill it
+    if len(probes) == 0:
+        return found[next(name for name in ("neighbour", "midpoint", "spline") if name in names)][0]
+    errors = np.linalg.norm(stacked[:, probes] - truth[probes], axis=-1).mean(axis=1)  # (E, L)
+    errors = np.maximum(0.5 * (errors + errors[:, ::-1]), 1e-12)
+    weights = (errors.min(axis=0) / errors) ** BLEND_POWER
+    return np.einsum("el,eli->li", weights / weights.sum(axis=0), stacked[:, 0])
 
 
 class _GapFiller:
@@ -560,10 +649,11 @@ class _GapFiller:
         is measured, not assumed: the same frames are held back in the nearest
         neighbouring traces, and frames of the same length just before and
         after the gap in this trace, every estimate fills those probe gaps,
-        and the estimates are blended by the inverse 4th power of their mean
-        probe error -- nearly a choice of the best, softened where they tie.
-        ``gaps`` must not read each other's frames (:meth:`fill_all`); all
-        their estimates, probes included, are made in one batch.
+        and the estimates are blended frame by frame by their probe errors
+        (:func:`blend_by_probes`) -- nearly a choice of the best, softened
+        where they tie. ``gaps`` must not read each other's frames
+        (:meth:`fill_all`); all their estimates, probes included, are made in
+        one batch.
         """
         length = gaps[0].length
         if self.params.n_probes == 0:  # the fast path: the per-frame constrained estimate alone
@@ -580,21 +670,10 @@ class _GapFiller:
         starts = np.array([m.start for group in members for m in group])
         found = self.estimates(columns, starts, length)
         truth = self.positions[starts[:, None] + np.arange(length), columns[:, None]]  # NaN for the gaps themselves
-        names = list(found)
-        errors = np.stack([np.linalg.norm(found[name] - truth, axis=-1).mean(axis=1) for name in names])  # (E, B)
-        usable = np.stack([~np.isnan(found[name]).any(axis=(1, 2)) for name in names])  # (E, B)
         first = 0
         for gap, group in zip(gaps, members):
-            have = np.nonzero(usable[:, first])[0]  # the estimates of this gap
-            probes = np.arange(first + 1, first + len(group))
-            probes = probes[usable[have][:, probes].all(axis=0)]  # a probe counts when all of them could fill it
-            if len(probes) == 0:
-                choice = next(name for name in ("neighbour", "midpoint", "spline") if names.index(name) in have)
-                blended = found[choice][first]
-            else:
-                mean_errors = np.maximum(errors[have][:, probes].mean(axis=1), 1e-12)
-                weights = (max(mean_errors.min(), 1e-12) / mean_errors) ** 4
-                blended = sum(weight / weights.sum() * found[names[e]][first] for e, weight in zip(have, weights))
+            rows = slice(first, first + len(group))
+            blended = blend_by_probes({name: estimate[rows] for name, estimate in found.items()}, truth[rows])
             self.write(slice(gap.start, gap.stop), gap.column, blended, Provenance.MIDPOINT)
             self.limit_gap_stretch(gap)
             first += len(group)
@@ -668,12 +747,16 @@ class _GapFiller:
             estimate[members] = _pca_fill_batch(windows, window_of.ravel(), target, included, reach, reach + length)
         return estimate
 
-    def held_splines(self, columns: np.ndarray, starts: np.ndarray, length: int) -> np.ndarray:
-        """(B, L, 3): per member, a cubic spline through its column's present samples near the gap, skipping the gap's frames.
+    def held_splines(self, columns: np.ndarray, starts: np.ndarray, length: int, degrees: tuple[int, ...] = (3,)) -> np.ndarray:
+        """(D, B, L, 3): per member, splines of ``degrees`` through its column's present samples near the gap, skipping the gap's frames.
 
         The samples within ``2 L + 2 context`` frames of the gap count, at most
         :data:`SPLINE_KNOTS` on each side; members whose known frames lie
-        alike share the spline weights.
+        alike share the spline weights. A spline of a degree above 3 is NaN
+        for members with fewer than ``(degree + 1) / 2`` samples on a side:
+        there its end conditions, not samples, would bound the gap, and a
+        high degree extrapolates wildly (metres off over a long gap at the
+        start of a take); the probes, with samples all round, would not show it.
         """
         reach = 2 * length + 2 * self.params.context
         offsets = np.arange(-reach, length + reach)
@@ -687,35 +770,46 @@ class _GapFiller:
         known[:, reach + length :] &= after
         packed = np.ascontiguousarray(np.packbits(known, axis=1))
         _, first, which = np.unique(packed.view(f"V{packed.shape[1]}").ravel(), return_index=True, return_inverse=True)
-        splines = np.empty((len(columns), length, 3))
+        splines = np.empty((len(degrees), len(columns), length, 3))
+        n_side = np.minimum(known[:, :reach].sum(axis=1), known[:, reach + length :].sum(axis=1))
         for index, member in enumerate(first):
             members = np.nonzero(which.ravel() == index)[0]
-            frames = offsets[known[member]]
-            values = self.positions[starts[members, None] + frames, columns[members, None]]  # (G, n, 3)
-            splines[members] = _interpolate(_spline_weights(tuple(frames.tolist()), length), values)
+            frames = tuple(offsets[known[member]].tolist())
+            values = self.positions[starts[members, None] + np.array(frames), columns[members, None]]  # (G, n, 3)
+            # all degrees in one product: their weights stacked along the frames
+            weights = np.concatenate([_spline_weights(frames, length, degree) for degree in degrees])
+            splines[:, members] = np.swapaxes(_interpolate(weights, values).reshape(len(members), len(degrees), length, 3), 0, 1)
+        for slot, degree in enumerate(degrees):
+            if degree > 3:
+                splines[slot, n_side < (degree + 1) // 2] = np.nan
         return splines
 
     def spline_estimates(self, columns: np.ndarray, starts: np.ndarray, length: int) -> dict[str, np.ndarray]:
-        """The marker's own cubic spline, and the same corrected by its neighbours; (B, L, 3) each.
+        """The marker's own cubic and quintic splines, and the cubic corrected by its neighbours; (B, L, 3) each.
 
         A spline held across the same frames of each neighbour misses that
         neighbour's true path by a residual; neighbours on a rope move
         together, so the mean of those residuals is added to the marker's
-        spline (NaN for members with no neighbour present near the gap).
+        spline (NaN for members with no neighbour present near the gap;
+        :func:`fit_neighbour_share` later takes the share the probes support).
+        The quintic spline is continuous in acceleration and jerk as well
+        (3.6: "velocity or acceleration"): closer than the cubic over short
+        gaps in smooth motion, further where the samples are noisy -- the
+        probes tell which.
         """
         reach = 2 * length + 2 * self.params.context
         donors = self.neighbour_table(columns, starts - reach, starts + length + reach - 1)[:, :2]
         donor_members, donor_slots = np.nonzero(donors >= 0)
-        splines = self.held_splines(np.concatenate([columns, donors[donor_members, donor_slots]]),
-                                    np.concatenate([starts, starts[donor_members]]), length)
-        own, held = splines[: len(columns)], splines[len(columns) :]
+        cubic, quintic = self.held_splines(np.concatenate([columns, donors[donor_members, donor_slots]]),
+                                           np.concatenate([starts, starts[donor_members]]), length, (3, 5))
+        own, held = cubic[: len(columns)], cubic[len(columns) :]
         rows = starts[donor_members, None] + np.arange(length)
         residuals = np.zeros(donors.shape + (length, 3))
         residuals[donor_members, donor_slots] = self.positions[rows, donors[donor_members, donor_slots, None]] - held
         n_donors = (donors >= 0).sum(axis=1)
         with np.errstate(invalid="ignore", divide="ignore"):
             corrected = own + residuals.sum(axis=1) / n_donors[:, None, None]
-        return {"spline": own, "spline+neighbours": corrected}
+        return {"spline": own, "spline+neighbours": corrected, "quintic": quintic[: len(columns)]}
 
     def neighbour_estimates(self, columns: np.ndarray, starts: np.ndarray, length: int) -> np.ndarray:
         """(B, L, 3): eq. 3.5 distances to two neighbours and a direction splined in a transported frame.
@@ -948,8 +1042,9 @@ def fill_gaps(traces: LabeledTraces, structure: RopeStructure, params: GapParams
     -------
     LabeledTraces
         Same ids and names; filled samples carry ``LINEAR`` (gaps shorter than
-        ``small_gap``, or no usable neighbour), ``MIDPOINT`` (eq. 3.5-3.8 and
-        the constrained variant) or ``EXTRAPOLATED`` (before the first or after
+        ``small_gap``, or no usable neighbour), ``MIDPOINT`` (eq. 3.5-3.8, and
+        the constrained variant's probe-weighted blend of rope and spline
+        estimates, 3.6) or ``EXTRAPOLATED`` (before the first or after
         the last sample of a trace). A trace with no sample at all stays empty.
     """
     filler = _GapFiller(traces, structure, params)
