@@ -4,8 +4,8 @@ After the stationary prefix has fixed the number and rest positions of the
 markers (:mod:`nrusd.track.clustering`), every later frame is labeled by
 predicting each trace's location with forward differencing of order ``s``
 (eq. 3.1-3.2, :mod:`nrusd.track.forward_difference`), searching the
-neighbourhood of the prediction (a distance matrix, or a KD-tree for large
-frames), and assigning the nearest provisional location. A location
+neighbourhood of the prediction, and assigning the nearest provisional
+location (the frame loop is compiled: :mod:`nrusd.track.frame_loop`). A location
 claimed by several traces stays with the closest trace; the others get a
 gap. Locations no trace takes are unused data (3.4.4 may add them back later).
 
