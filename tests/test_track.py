@@ -519,3 +519,18 @@ def test_star_shortcut_gives_the_hungarian_assignment_whenever_it_applies():
         good = allowed[rows, cols]
         assert sorted(zip(*stars)) == sorted(zip(rows[good], cols[good]))
     assert n_applied > 100  # the shortcut is the common case, and was checked on it
+
+
+def test_lost_actor_traces_are_found_again_where_their_body_links_hold():
+    from nrusd.capture.rigs import make_scene
+
+    # seed 9: the hands' actor traces were lost at 10 m/s and never found again, so both rope-end traces
+    # took the free hand markers beside them (rope 90.96 %); with body links both hands come back
+    scene = make_scene("jump-rope", seed=9, duration=10.0)
+    rope = np.nonzero(scene.rope_of_trace >= 0)[0]
+    rest = scene.truth.positions[0][rope]
+    selection = RopeSelection(region=tuple(rest.min(0) - 0.05) + tuple(rest.max(0) + 0.05))
+    separated = track_rope_and_actor(scene.frames, TrackParams(stationary_seconds=scene.stationary_frames / scene.rate),
+                                     selection)
+    assert score_labeling(separated.rope.source, scene.frames.labels).accuracy >= 0.99
+    assert score_labeling(separated.actor.source, scene.frames.labels).accuracy >= 0.99

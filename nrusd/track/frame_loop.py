@@ -345,19 +345,20 @@ def _exchange_folded(point_of, locations, predicted, pairs, limits, segments_of)
 
 
 @njit(cache=True)
-def _drop_unanchored(point_of, is_lost, pairs, anchors_needed):
+def _drop_unanchored(point_of, is_lost, pairs, anchors_needed, locations, body_links, body_limits):
     """A trace in a gap for long (``is_lost``) may only take a location next to found rope neighbours, in place.
 
     Its prediction has drifted, so a location near it is as likely another
     lost marker; found neighbours (checked by the stretch gate) anchor it,
-    at least one and ``anchors_needed (N,)`` of them. Beyond 3.4.3's small
+    at least one and ``anchors_needed (N,)`` of them. A trace on no rope is
+    anchored by its ``body_links (K, 2)`` whose squared lengths lie within
+    ``body_limits (K, 2)`` (low, high). Beyond 3.4.3's small
     gaps (``TrackParams.anchor_after_frames``): on the real ropes a trace 6
     frames into a gap beside two missing neighbours took the next marker
     along (DLO1/61 seed 2 98.95 %, 100 % with the anchor; dangling-ropes
-    seeds 1-12 unchanged, seed 14 98.7 -> 97.2 %). A trace on no rope (an
-    actor's) has no anchor and stays lost: measured on the jump rope (seeds
-    1-3), letting actor traces re-acquire raised their coverage from 75-88 %
-    to 94-97 % but their accuracy fell to 98.5 % on one seed.
+    seeds 1-12 unchanged, seed 14 98.7 -> 97.2 %). Actor traces found again
+    next to one found body link fell to 97.8 % accuracy on jump rope seed 11;
+    with both links 99.57 % or better on seeds 1-12.
     """
     anchors = np.zeros(len(point_of), dtype=np.int64)
     for e in range(len(pairs)):
@@ -365,6 +366,14 @@ def _drop_unanchored(point_of, is_lost, pairs, anchors_needed):
         if point_of[b] >= 0:
             anchors[a] += 1
         if point_of[a] >= 0:
+            anchors[b] += 1
+    for e in range(len(body_links)):
+        a, b = body_links[e, 0], body_links[e, 1]
+        if point_of[a] < 0 or point_of[b] < 0:
+            continue
+        squared = _squared_distance(locations[point_of[a]], locations[point_of[b]])
+        if body_limits[e, 0] <= squared <= body_limits[e, 1]:
+            anchors[a] += 1
             anchors[b] += 1
     for t in range(len(point_of)):
         if is_lost[t] and point_of[t] >= 0 and anchors[t] < max(anchors_needed[t], 1):
@@ -451,7 +460,7 @@ def _structural_estimate(t, located, adjacent, across_from, across_to, seen_i, s
 @njit(cache=True)
 def track_frames(start, stop, positions, offsets, history, n_history, gap_length, n_temporary, residual, adaptive,
                  order_of, table, rules, n_traces, search_radius, radius_growth, max_coast_frames, anchor_after_frames, decay,
-                 pairs, limits, segments_of, anchors_needed, enabled, emit, adjacent, across_from, across_to, seen_i, seen_j, alpha, beta,
+                 pairs, limits, segments_of, anchors_needed, body_links, body_limits, enabled, emit, adjacent, across_from, across_to, seen_i, seen_j, alpha, beta,
                  source, temporary_positions, is_temporary):
     """Label frames ``start..stop-1``, carrying the per-trace state (updated in place) from frame to frame.
 
@@ -463,10 +472,12 @@ def track_frames(start, stop, positions, offsets, history, n_history, gap_length
     and ``seen_i``/``seen_j (N, 3)`` the last sighting of each rope trace and
     its neighbour (eq. 3.5's ``k``). ``radius_growth`` is metres per frame in
     a gap. A rope trace in a gap for more than ``anchor_after_frames`` is
-    found again only next to a found rope neighbour; a trace on no rope is
-    not found again after ``max_coast_frames``. ``pairs (E, 2)``/``limits (E,)`` are the
+    found again only next to found rope neighbours, a trace on no rope after
+    ``max_coast_frames`` only where its body links hold. ``pairs (E, 2)``/``limits (E,)`` are the
     rope segments and their squared eq. 3.4 limits (E = 0: no gate),
-    ``anchors_needed (N,)`` the found neighbours a lost rope trace needs;
+    ``anchors_needed (N,)`` the found neighbours a lost trace needs,
+    ``body_links (K, 2)``/``body_limits (K, 2)`` the anchors of traces on no
+    rope and their squared (low, high) lengths;
     ``enabled (N,)`` marks the traces bridged through gaps by eq. 3.10.
     Writes ``source[i]`` and, with ``emit``, ``temporary_positions[i]`` and ``is_temporary[i]``.
     """
@@ -496,7 +507,7 @@ def track_frames(start, stop, positions, offsets, history, n_history, gap_length
             if gate:
                 _exchange_folded(point_of, locations, predicted, pairs, limits, segments_of)
                 _drop_stretched(point_of, locations, predicted, pairs, limits, False, no_one)
-                _drop_unanchored(point_of, is_lost, pairs, anchors_needed)
+                _drop_unanchored(point_of, is_lost, pairs, anchors_needed, locations, body_links, body_limits)
         matched = point_of >= 0
         for t in range(n_all):
             if matched[t]:
@@ -541,7 +552,7 @@ def track_frames(start, stop, positions, offsets, history, n_history, gap_length
                 found_by[chosen] = True
             if gate:
                 _drop_stretched(point_of, locations, next_history, pairs, limits, True, found_by)
-                _drop_unanchored(point_of, is_lost, pairs, anchors_needed)
+                _drop_unanchored(point_of, is_lost, pairs, anchors_needed, locations, body_links, body_limits)
             for t in range(n_all):
                 if retry[t] and point_of[t] >= 0:
                     matched[t] = True

@@ -85,8 +85,8 @@ class TrackParams:
     anchor_after_frames: int = field(
         default=4,  # 3.4.3: gaps under 5 frames are small; beyond them the prediction alone is not trusted
         metadata={"help": "frames in a gap after which a rope trace is found again only next to a found rope "
-                          "neighbour (with the rope structure; a trace on no rope is not found again after "
-                          "max_coast_frames)"})
+                          "neighbour (with the rope structure; an actor's trace, after max_coast_frames, only where the "
+                          "distances to its nearest actor markers in the prefix hold)"})
     stationary_seconds: float = field(
         default=1.0,  # 3.4.1: "stationary for approximately one second"
         metadata={"help": "3.4.1: length of the stationary prefix, seconds"})
@@ -257,6 +257,7 @@ def track_from_prefix(
     temporary: StructuralEstimate | None = None,
     segments: tuple[np.ndarray, np.ndarray] | None = None,
     anchor_both_sides: bool = False,
+    body_links: tuple[np.ndarray, np.ndarray] | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> list[tuple[np.ndarray, np.ndarray | None, np.ndarray | None]]:
     """Label every frame after the prefix by forward-differencing prediction (second round, 3.4.1).
@@ -290,6 +291,12 @@ def track_from_prefix(
     anchor_both_sides : bool
         A rope trace found again after ``anchor_after_frames`` needs both
         rope neighbours found (one at a rope end), not just one.
+    body_links : ((K, 2) int, (K,) float), optional
+        Pairs of traces on no rope (an actor's) and their prefix distances,
+        metres: such a trace lost for ``max_coast_frames`` is found again
+        only where the distances to all its linked traces are within
+        ``stretch_gate`` of the prefix's (both ways: a body does not
+        stretch or shrink); without links it is not found again.
     progress : callable, optional
         Called with the number of frames done since the last call.
 
@@ -332,8 +339,16 @@ def track_from_prefix(
     for e, (a, b) in enumerate(pairs):
         for t in (a, b):
             segments_of[t, int(segments_of[t, 0] >= 0)] = e
+    links, link_limits = np.zeros((0, 2), dtype=np.int64), np.zeros((0, 2))
+    if body_links is not None and len(body_links[0]):
+        links = np.concatenate([body_links[0] + v * n_traces for v in range(n_variants)]).astype(np.int64)
+        tolerance = params.stretch_gate
+        link_limits = np.tile(np.column_stack([((1 - tolerance) * body_links[1]) ** 2,
+                                               ((1 + tolerance) * body_links[1]) ** 2]), (n_variants, 1))
     n_segments = (segments_of >= 0).sum(axis=1)
     anchors_needed = n_segments if anchor_both_sides else np.minimum(n_segments, 1)
+    n_links = np.bincount(links.ravel(), minlength=n_all)
+    anchors_needed = np.where(n_segments > 0, anchors_needed, n_links)
     step = max(1, (n_frames - n_prefix) // 100)
     for start in range(n_prefix, n_frames, step):
         stop = min(start + step, n_frames)
@@ -341,7 +356,7 @@ def track_from_prefix(
                      residual, params.adaptive_order, order_of, weight_table(max_order), rules, n_traces,
                      params.search_radius, params.search_radius * params.gap_radius_growth, params.max_coast_frames,
                      params.anchor_after_frames,
-                     params.order_residual_decay, pairs, limits, segments_of, anchors_needed, temporary.enabled, emit, temporary.adjacent,
+                     params.order_residual_decay, pairs, limits, segments_of, anchors_needed, links, link_limits, temporary.enabled, emit, temporary.adjacent,
                      temporary.across_from, temporary.across_to, temporary.seen_i, temporary.seen_j,
                      temporary.alpha, temporary.beta, source, temporary_positions, is_temporary)
         if progress is not None and stop - start == step:
