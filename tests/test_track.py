@@ -385,18 +385,23 @@ def test_jump_rope_structure_is_the_true_rope_order():
     assert list(found) in (list(truth), list(truth[::-1]))
 
 
-def test_lost_jump_rope_traces_are_found_again_only_between_found_neighbours():
+def separated_jump_rope(seed: int):
+    """(rope, actor) labeling accuracy of a 10 s jump-rope rig scene separated with the default parameters."""
     from nrusd.capture.rigs import make_scene
 
-    # seed 6: a rope trace lost at 10 m/s was found again on the marker two places along the U-shaped
-    # rope (its chord passes the stretch gate) with one neighbour found: 91.8 % before both were required
-    scene = make_scene("jump-rope", seed=6, duration=10.0)
+    scene = make_scene("jump-rope", seed=seed, duration=10.0)
     rope = np.nonzero(scene.rope_of_trace >= 0)[0]
     rest = scene.truth.positions[0][rope]
     selection = RopeSelection(region=tuple(rest.min(0) - 0.05) + tuple(rest.max(0) + 0.05))
     separated = track_rope_and_actor(scene.frames, TrackParams(stationary_seconds=scene.stationary_frames / scene.rate),
                                      selection)
-    assert score_labeling(separated.rope.source, scene.frames.labels).accuracy >= 0.99
+    return tuple(score_labeling(part.source, scene.frames.labels).accuracy for part in (separated.rope, separated.actor))
+
+
+def test_lost_jump_rope_traces_are_found_again_only_between_found_neighbours():
+    # seed 6: a rope trace lost at 10 m/s was found again on the marker two places along the U-shaped
+    # rope (its chord passes the stretch gate) with one neighbour found: 91.8 % before both were required
+    assert separated_jump_rope(6)[0] >= 0.99
 
 
 def test_frame_search_finds_the_nearest_free_location_within_the_radius_as_a_kd_tree_does():
@@ -522,15 +527,7 @@ def test_star_shortcut_gives_the_hungarian_assignment_whenever_it_applies():
 
 
 def test_lost_actor_traces_are_found_again_where_their_body_links_hold():
-    from nrusd.capture.rigs import make_scene
-
     # seed 9: the hands' actor traces were lost at 10 m/s and never found again, so both rope-end traces
     # took the free hand markers beside them (rope 90.96 %); with body links both hands come back
-    scene = make_scene("jump-rope", seed=9, duration=10.0)
-    rope = np.nonzero(scene.rope_of_trace >= 0)[0]
-    rest = scene.truth.positions[0][rope]
-    selection = RopeSelection(region=tuple(rest.min(0) - 0.05) + tuple(rest.max(0) + 0.05))
-    separated = track_rope_and_actor(scene.frames, TrackParams(stationary_seconds=scene.stationary_frames / scene.rate),
-                                     selection)
-    assert score_labeling(separated.rope.source, scene.frames.labels).accuracy >= 0.99
-    assert score_labeling(separated.actor.source, scene.frames.labels).accuracy >= 0.99
+    rope, actor = separated_jump_rope(9)
+    assert rope >= 0.99 and actor >= 0.99
