@@ -349,11 +349,12 @@ def track_from_prefix(
     anchors_needed = n_segments if anchor_both_sides else np.minimum(n_segments, 1)
     n_links = np.bincount(links.ravel(), minlength=n_all)
     anchors_needed = np.where(n_segments > 0, anchors_needed, n_links)
+    table = weight_table(max_order)
     step = max(1, (n_frames - n_prefix) // 100)
     for start in range(n_prefix, n_frames, step):
         stop = min(start + step, n_frames)
         track_frames(start, stop, frames.positions, frames.frame_offsets, history, n_history, gap_length, n_temporary,
-                     residual, params.adaptive_order, order_of, weight_table(max_order), rules, n_traces,
+                     residual, params.adaptive_order, order_of, table, rules, n_traces,
                      params.search_radius, params.search_radius * params.gap_radius_growth, params.max_coast_frames,
                      params.anchor_after_frames,
                      params.order_residual_decay, pairs, limits, segments_of, anchors_needed, links, link_limits, temporary.enabled, emit, temporary.adjacent,
@@ -414,8 +415,8 @@ def _contradicted(sources: np.ndarray, n_points: int) -> np.ndarray:
     columns = np.broadcast_to(np.arange(sources.shape[2]), sources.shape[1:])
     for labeling, source in zip(trace_of, sources):
         labeling[source[source >= 0]] = columns[source >= 0]
-    first = np.where(trace_of >= 0, trace_of, sources.shape[2]).min(axis=0)
-    contradicted |= (trace_of.max(axis=0) >= 0) & (first != trace_of.max(axis=0))
+    first, last = np.where(trace_of >= 0, trace_of, sources.shape[2]).min(axis=0), trace_of.max(axis=0)
+    contradicted |= (last >= 0) & (first != last)
     return np.nonzero(contradicted)[0]
 
 

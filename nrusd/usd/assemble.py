@@ -44,7 +44,7 @@ from pxr import Kind, Sdf, Usd, UsdGeom, UsdUtils, Vt
 
 from nrusd.errors import LayerContentError, ParameterError
 from nrusd.fileio import atomic_output
-from nrusd.usd.layer import USD_SUFFIXES, LayerProvenance, create_stage, open_stage
+from nrusd.usd.layer import USD_SUFFIXES, LayerProvenance, check_output_path, create_stage, open_stage
 
 USDZ_SUFFIX = ".usdz"
 ASSET_SUFFIXES = (*USD_SUFFIXES, USDZ_SUFFIX)
@@ -220,16 +220,6 @@ def _child_names(parts: list[AssetPart], summaries: list[LayerSummary]) -> list[
                 f"or put them in variants of one set (--variant SET=NAME:LAYER)")
         placed[(part.variant_set, part.variant, name)] = part
     return names
-
-
-def check_asset_output(path: str | os.PathLike) -> Path:
-    """Validate the output path of an asset (.usda, .usdc, .usd or .usdz) before any work is done."""
-    path = Path(path)
-    if path.suffix not in ASSET_SUFFIXES:
-        raise ParameterError(f"{path}: output must end in one of {', '.join(ASSET_SUFFIXES)}")
-    if not path.parent.is_dir():
-        raise ParameterError(f"{path}: folder {path.parent} does not exist")
-    return path
 
 
 def _anchored(path: str) -> str:
@@ -479,7 +469,7 @@ def assemble_asset(
 
     Nothing is written if any input is bad; the output appears whole or not at all.
     """
-    output_path = check_asset_output(output_path)
+    output_path = check_output_path(output_path, ASSET_SUFFIXES)
     name = name if name is not None else re.sub(r"\W", "_", output_path.stem)
     if name[:1].isdigit():
         name = f"_{name}"
@@ -523,7 +513,6 @@ __all__ = [
     "AssetPart",
     "LayerSummary",
     "assemble_asset",
-    "check_asset_output",
     "content_name",
     "parse_layer_spec",
     "parse_variant_spec",

@@ -82,12 +82,12 @@ def provenance_dict(provenance: LayerProvenance) -> dict:
     }
 
 
-def check_output_path(path: str | os.PathLike) -> Path:
-    """Validate an output layer path before any work is done."""
+def check_output_path(path: str | os.PathLike, suffixes: tuple[str, ...] = USD_SUFFIXES) -> Path:
+    """Validate an output path (a layer, or any file ending in one of ``suffixes``) before any work is done."""
     path = Path(path)
-    if path.suffix not in USD_SUFFIXES:
-        raise ParameterError(f"{path}: output must end in one of {', '.join(USD_SUFFIXES)}")
-    if not path.parent.exists():
+    if path.suffix not in suffixes:
+        raise ParameterError(f"{path}: output must end in one of {', '.join(suffixes)}")
+    if not path.parent.is_dir():
         raise ParameterError(f"{path}: folder {path.parent} does not exist")
     return path
 
