@@ -81,7 +81,8 @@ def test_unused_frames_must_match_the_traces(ropes):
 
 
 @pytest.mark.parametrize("changes", [{"alpha": 2.0}, {"max_distance": 0.0}, {"max_prediction_error": 0.0},
-                                     {"max_rounds": 0}])
+                                     {"max_rounds": 0}, {"max_fill_error": -0.01}, {"max_fill_error": np.nan},
+                                     {"min_fill_run": 0}])
 def test_bad_unused_parameters_name_the_parameter(changes):
     with pytest.raises(ParameterError, match=next(iter(changes))):
         UnusedParams(**changes)
@@ -122,3 +123,50 @@ def test_long_gaps_of_rope_neighbours_are_refilled_from_both_ends(ropes):
     assert remaining.n_points == 0
     np.testing.assert_array_equal(filled.positions, truth.positions)
     assert (filled.provenance[40:100, [2, 3]] == Provenance.RECOVERED_UNUSED).all()
+
+
+def _hidden_then_back_elsewhere(truth, column: int, hidden: slice, back_from: int):
+    """Traces with ``column`` missing from ``hidden.start`` on; its marker unseen in ``hidden``, unused after."""
+    positions = truth.positions.copy()
+    positions[hidden.start:, column] = np.nan
+    points = {f: [truth.positions[f, column]] for f in range(back_from, truth.n_frames)}
+    return LabeledTraces.from_positions(positions, truth.meta), points
+
+
+def test_a_marker_back_after_a_hidden_stretch_is_found_inside_its_gap_along_the_fill(ropes):
+    truth, structure = ropes
+    middle = 2  # both rope neighbours present: the fill interpolates
+    traces, points = _hidden_then_back_elsewhere(truth, middle, slice(60, 80), 80)
+    points[120] = points[120] + [truth.positions[120, middle] + [0.05, 0.0, 0.0]]  # a ghost 5 cm off the fill
+    unused = cloud(truth.n_frames, points, truth.meta)
+    # the gap runs to the end and the marker came back far from its last sighting: gap ends never reach it
+    plain, left = add_unused(traces, unused, structure)
+    assert (plain.provenance[60:, middle] == Provenance.MISSING).all() and left.n_points == unused.n_points
+    # a fill with the error of a midpoint estimate (1 cm) finds every sample of it, and not the ghost
+    estimate = truth.positions + [0.0, 0.0, 0.01]
+    found, left = add_unused(traces, unused, structure, estimate=estimate)
+    assert (found.provenance[80:, middle] == Provenance.RECOVERED_UNUSED).all()
+    assert (found.provenance[60:80, middle] == Provenance.MISSING).all()
+    np.testing.assert_array_equal(found.positions[80:, middle], truth.positions[80:, middle])
+    assert left.n_points == 1 and np.allclose(left.positions[0], truth.positions[120, middle] + [0.05, 0, 0])
+    # off by more than max_fill_error, it finds nothing
+    far, _ = add_unused(traces, unused, structure, estimate=truth.positions + [0.0, 0.0, 0.03])
+    assert (far.provenance[60:, middle] == Provenance.MISSING).all()
+
+
+def test_inside_a_gap_nothing_is_taken_where_it_is_ambiguous_or_the_fill_extrapolates(ropes):
+    truth, structure = ropes
+    middle, end = 2, 4
+    traces, points = _hidden_then_back_elsewhere(truth, middle, slice(60, 80), 80)
+    # a second location within reach of the fill in every frame: which one is the marker?
+    twin = {f: p + [truth.positions[f, middle] + [0.0, 0.015, 0.0]] for f, p in points.items()}
+    twins, _ = add_unused(traces, cloud(truth.n_frames, twin, truth.meta), structure, estimate=truth.positions)
+    assert (twins.provenance[60:, middle] == Provenance.MISSING).all()
+    # a rope end has one neighbour: its fill is an extrapolation and is not gone by
+    traces, points = _hidden_then_back_elsewhere(truth, end, slice(60, 80), 80)
+    ends, _ = add_unused(traces, cloud(truth.n_frames, points, truth.meta), structure, estimate=truth.positions)
+    assert (ends.provenance[60:, end] == Provenance.MISSING).all()
+    # runs shorter than min_fill_run are not taken
+    traces, points = _hidden_then_back_elsewhere(truth, middle, slice(60, 80), 196)
+    short, _ = add_unused(traces, cloud(truth.n_frames, points, truth.meta), structure, estimate=truth.positions)
+    assert (short.provenance[60:, middle] == Provenance.MISSING).all()

@@ -316,13 +316,16 @@ def test_a_rope_trace_long_in_a_gap_beside_missing_neighbours_does_not_take_the_
     from nrusd.track.pipeline import RopeParams, reconstruct_ropes
 
     # this recording with these artifacts loses three neighbouring markers near its end; one trace,
-    # 6 frames into its gap, lies within reach of the next marker along, whose own trace is lost
+    # 6 frames into its gap, lies within reach of the next marker along, whose own trace is lost;
+    # the anchor alone prevents it (without the bridged consensus labeling, which also would)
     frames = real_rope_capture(shared_data / "deform-rope" / "DLO1" / "eval" / "61.npz", 2)
     accuracy = {}
     for anchor in (TrackParams().anchor_after_frames, 10):
-        params = RopeParams(track=TrackParams(anchor_after_frames=anchor), gaps=GapParams(method="midpoint"))
-        accuracy[anchor] = reconstruct_ropes(frames, params).report["labeling"]["accuracy"]
+        track = TrackParams(anchor_after_frames=anchor, consensus_bridge=False)
+        accuracy[anchor] = reconstruct_ropes(frames, RopeParams(track=track, gaps=GapParams(method="midpoint"))
+                                             ).report["labeling"]["accuracy"]
     assert accuracy[TrackParams().anchor_after_frames] == 1.0 > accuracy[10]
+    assert reconstruct_ropes(frames, RopeParams(gaps=GapParams(method="midpoint"))).report["labeling"]["accuracy"] == 1.0
 
 
 # ---------------------------------------------------------------- extensions: adaptive order, U-shaped ropes

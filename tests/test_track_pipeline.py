@@ -99,3 +99,18 @@ def test_simulated_dangling_ropes_struck_by_a_stick():
     single = reconstruct_ropes(scene.frames, dataclasses.replace(
         params, track=dataclasses.replace(params.track, consensus=False)))
     assert single.report["labeling"]["accuracy"] < result.report["labeling"]["accuracy"]
+
+
+def test_the_bridged_consensus_labeling_disputes_a_latch_onto_a_lost_marker():
+    from nrusd.capture.rigs import make_scene
+    from nrusd.repair.gaps import GapParams
+
+    # on this seed a trace of one rope loses its marker for good; the others' velocity-only labelings let
+    # a trace of the next rope take that marker when they pass close, and no segment stretches
+    scene = make_scene("dangling-ropes", seed=14, duration=10.0)
+    track = TrackParams(stationary_seconds=scene.stationary_frames / scene.rate)
+    accuracy = {}
+    for bridge in (True, False):
+        params = RopeParams(track=dataclasses.replace(track, consensus_bridge=bridge), gaps=GapParams(method="midpoint"))
+        accuracy[bridge] = reconstruct_ropes(scene.frames, params).report["labeling"]["accuracy"]
+    assert accuracy[True] >= 0.999 and accuracy[False] < 0.99

@@ -14,9 +14,10 @@ forward-differencing prediction (--order 1..3, or per trace with
 trace keeping a shared location (--assignment conflicts: the traces sharing a
 location share out their neighbourhoods instead). The rope
 structure is then inferred from the prefix and a second pass is steered by it
-(gaps bridged by the rope neighbours, eq. 3.10; no match that stretches a rope,
-eq. 3.4) -- by default three variants of it (orders 2 and 3, both conflict
-rules), keeping only the samples they agree on (--no-consensus: one).
+(no match that stretches a rope, eq. 3.4; with --bridge-gaps, gaps bridged by
+the rope neighbours, eq. 3.10) -- by default three variants of it (orders 2 and
+3, both conflict rules; the first bridges gaps, --no-consensus-bridge: none),
+keeping only the samples they agree on (--no-consensus: one).
 Locations no trace takes go to /Capture/Unused. The traces get static
 nrusd:trace:rope and nrusd:trace:orderAlongRope arrays.
 

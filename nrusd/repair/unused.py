@@ -16,12 +16,21 @@ is unobserved take its rope neighbour's location when the two are closer than
 and then follow the neighbour for the rest of the gap -- 94 of 301 additions
 on the real rope DLO1/62, where the anchor's two markers are 2.2 cm apart
 (with the gate: 0 wrong of 784 over the 8 recordings, 2 seeds each, 'nrusd repair' on tracked traces).
+
+A second extension starts inside gaps: given the previous round's fill
+(3.4.3), an unused location that sits on the fill of a marker between two
+found rope neighbours, unambiguously, for ``min_fill_run`` frames in a row
+is found again there, and grows out like a gap end. It finds markers that
+were hidden for a while and came back elsewhere, which gap ends never
+reach (dangling-ropes seeds 1-20: 785 found, none wrong; with what grows
+from them, recall up 0.5 points on average and up to 2).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from nrusd.capture.model import LabeledTraces, Provenance, UnlabeledFrames
 from nrusd.errors import CaptureContentError, ParameterError, require
@@ -37,6 +46,8 @@ class UnusedParams:
     max_distance: float = field(default=0.03, metadata={"help": "metres: farthest an unused location may be from the trace's sample in the neighbouring frame"})  # eq. 3.9 takes the nearest; bounded so a far ghost is not taken
     max_prediction_error: float = field(default=0.015, metadata={"help": "metres: farthest an unused location may be from the trace's constant-velocity prediction (eq. 3.1, s = 2); inf turns the gate off"})  # an acceleration of 150 m/s^2 at 100 Hz; below the tightest real marker spacing (2.2 cm, DLO1)
     max_rounds: int = field(default=10000, metadata={"help": "most passes over the gap ends"})  # 3.4.4 "until no more unused data is added"
+    max_fill_error: float = field(default=0.02, metadata={"help": "metres: inside a gap, farthest an unused location may be from the previous round's fill to be found again there; 0 turns it off"})  # the midpoint fill's mean error on long rope gaps is about 2 cm (tools/bench_gapfill.py)
+    min_fill_run: int = field(default=5, metadata={"help": "frames: fewest consecutive gap frames such locations must cover, linked frame to frame within max_distance"})  # 3.4.3: gaps under 5 frames are small
 
     def __post_init__(self) -> None:
         check_alpha(self.alpha)
@@ -46,6 +57,10 @@ class UnusedParams:
                 f"max_prediction_error must be a positive distance in metres (or inf), got {self.max_prediction_error!r}")
         require(isinstance(self.max_rounds, int) and self.max_rounds >= 1, ParameterError,
                 f"max_rounds must be a whole number >= 1, got {self.max_rounds!r}")
+        require(np.isfinite(self.max_fill_error) and self.max_fill_error >= 0, ParameterError,
+                f"max_fill_error must be a distance in metres >= 0, got {self.max_fill_error!r}")
+        require(isinstance(self.min_fill_run, int) and self.min_fill_run >= 1, ParameterError,
+                f"min_fill_run must be a whole number of frames >= 1, got {self.min_fill_run!r}")
 
 
 def _gap_ends(present: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -101,11 +116,71 @@ def _is_predicted(positions: np.ndarray, frames: np.ndarray, columns: np.ndarray
     return ~has_before | (error <= max_error)
 
 
+def _along_fill(positions: np.ndarray, estimate: np.ndarray, locations: np.ndarray, location_frames: np.ndarray,
+                pairs: np.ndarray, limit: np.ndarray, params: UnusedParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(frames, columns, indices into ``locations``): unused locations that carry rope traces through their gaps.
+
+    3.4.4 grows a gap in from its ends, so a marker that was hidden for a
+    while and came back elsewhere is lost for the rest of the gap. The
+    previous round's fill ``estimate (F, M, 3)`` (3.4.3) says where it is
+    when the fill is an interpolation between two rope neighbours present
+    in the frame: such a gap sample takes the one location of
+    ``locations (P, 3)`` (in frames ``location_frames (P,)``) within
+    ``max_fill_error`` of its fill if the location is nearer that fill than
+    to any other rope trace's sample or fill in the frame, puts no segment
+    over ``limit`` (eq. 3.4), and such locations follow each other, each
+    within ``max_distance`` of the last, for at least ``min_fill_run``
+    frames. Each location goes to one trace.
+    """
+    empty = np.zeros(0, dtype=np.int64)
+    present = ~np.isnan(positions[..., 0])
+    n_present = np.zeros(present.shape, dtype=np.int64)
+    for a, b in pairs:
+        n_present[:, a] += present[:, b]
+        n_present[:, b] += present[:, a]
+    # the fill is an interpolation between two found neighbours, not an extrapolation
+    frame_index, column = np.nonzero(~present & (n_present == 2) & ~np.isnan(estimate[..., 0]))
+    if not len(frame_index) or not len(locations):
+        return empty, empty, empty
+    radius = params.max_fill_error
+    # frames far apart along a fourth axis, so one tree answers every frame's queries
+    separation = 10.0 * (radius + params.max_distance) + 1e3
+    distance, nearest = cKDTree(np.column_stack([locations, location_frames * separation])).query(
+        np.column_stack([estimate[frame_index, column], frame_index * separation]), k=2, distance_upper_bound=radius)
+    alone = (distance[:, 0] <= radius) & ~(distance[:, 1] <= radius)  # one location in reach, not two
+    frame_index, column, index = frame_index[alone], column[alone], nearest[alone, 0]
+    location = locations[index]
+    # the location's nearest rope trace in its frame, by sample or fill, must be this one
+    on_rope = np.zeros(present.shape[1], dtype=bool)
+    on_rope[pairs.ravel()] = True
+    where = np.where(present[..., None], positions, estimate)
+    owner_frame, owner = np.nonzero(~np.isnan(where[..., 0]) & on_rope[None, :])
+    _, nearest_owner = cKDTree(np.column_stack([where[owner_frame, owner], owner_frame * separation])).query(
+        np.column_stack([location, frame_index * separation]))
+    keep = owner[nearest_owner] == column
+    for s, (a, b) in enumerate(pairs):  # eq. 3.4 (corrected) against the two neighbours
+        for own, other in ((a, b), (b, a)):
+            at = np.nonzero(column == own)[0]
+            keep[at[np.linalg.norm(location[at] - positions[frame_index[at], other], axis=-1) > limit[s]]] = False
+    frame_index, column, index, location = frame_index[keep], column[keep], index[keep], location[keep]
+    if not len(column):
+        return empty, empty, empty
+    order = np.lexsort((frame_index, column))
+    frame_index, column, index, location = frame_index[order], column[order], index[order], location[order]
+    linked = ((column[1:] == column[:-1]) & (frame_index[1:] == frame_index[:-1] + 1)
+              & (np.linalg.norm(location[1:] - location[:-1], axis=-1) <= params.max_distance))
+    run = np.cumsum(np.concatenate([[True], ~linked])) - 1
+    long_enough = np.bincount(run)[run] >= params.min_fill_run
+    return frame_index[long_enough], column[long_enough], index[long_enough]
+
+
 def add_unused(
     traces: LabeledTraces,
     unused: UnlabeledFrames | None,
     structure: RopeStructure,
     params: UnusedParams = UnusedParams(),
+    *,
+    estimate: np.ndarray | None = None,
 ) -> tuple[LabeledTraces, UnlabeledFrames | None]:
     """Fill gap samples from unused provisional locations (3.4.4, eq. 3.9).
 
@@ -118,6 +193,10 @@ def add_unused(
     structure : RopeStructure
         For the stretch check; traces on no rope get no check.
     params : UnusedParams
+    estimate : (F, M, 3) float, optional
+        A fill of the same traces (the previous round's, 3.4.3): unused
+        locations along it inside a gap are found again first
+        (:func:`_along_fill`) and grow out from there like gap ends.
 
     Returns
     -------
@@ -147,6 +226,13 @@ def add_unused(
     # its candidates only lose locations to other ends, its prediction only gains a sample to go by,
     # and a rope neighbour once present only vetoes more; so later rounds look only at the ends that
     # the samples just added are the reference of.
+    if estimate is not None and params.max_fill_error > 0 and len(pairs):
+        spare = np.nonzero(available)[0]
+        frames, columns, index = _along_fill(positions, estimate, unused.positions[spare], unused.frame_of_point()[spare],
+                                             pairs, limit, params)
+        positions[frames, columns] = unused.positions[spare[index]]
+        provenance[frames, columns] = Provenance.RECOVERED_UNUSED
+        available[spare[index]] = False
     present = provenance != Provenance.MISSING
     frames, columns, references = _gap_ends(present)
     for _ in range(params.max_rounds):

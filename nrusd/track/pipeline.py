@@ -294,12 +294,12 @@ def reconstruct_ropes(
     unused, _ = unused_frames(tracked.unused, is_disputed)
     disputed, _ = unused_frames(tracked.unused, ~is_disputed)
     rounds_report, n_swaps, n_recovered = [], 0, 0
-    checks, rounds = [], 0
+    checks, rounds, estimate = [], 0, None
     for rounds in range(1, params.max_rounds + 1):
         before = traces.provenance.copy()
         traces, swap_report = repair_swaps(traces, structure, params.swaps, method=params.swap_method)
         n_before = unused.n_points
-        traces, remaining = add_unused(traces, unused, structure, params.unused)
+        traces, remaining = add_unused(traces, unused, structure, params.unused, estimate=estimate)
         unused = remaining if remaining is not None else unused
         kept = traces
         traces = fill_gaps(traces, structure, params.gaps)
@@ -313,6 +313,7 @@ def reconstruct_ropes(
         unchanged = swap_report.n_swaps == 0 and added == 0 and np.array_equal(before, kept.provenance)
         if all(row["converged"] for row in checks) or unchanged or rounds == params.max_rounds:
             break
+        estimate = traces.positions
         traces = _drop_fills(traces)
     unused = merge_frames(unused, disputed)
     converged = np.array([row["converged"] for row in checks], dtype=bool)

@@ -14,6 +14,8 @@ between consecutive markers (m-bar of 3.4.2).
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 from scipy.cluster.hierarchy import fcluster, linkage
 from scipy.sparse.csgraph import depth_first_order, minimum_spanning_tree, shortest_path
@@ -217,12 +219,16 @@ class StructuralEstimate:
         self.seen_i = np.full((n_traces, 3), np.nan)
         self.seen_j = np.full((n_traces, 3), np.nan)
 
-    def repeated(self, n_copies: int) -> StructuralEstimate:
-        """The same estimate, with fresh sightings, over ``n_copies`` copies of the traces stacked side by side."""
+    def repeated(self, n_copies: int, copies_enabled: Sequence[bool] | None = None) -> StructuralEstimate:
+        """The same estimate, with fresh sightings, over ``n_copies`` copies of the traces stacked side by side.
+
+        ``copies_enabled (n_copies,)`` turns it off for some copies (on for all when None).
+        """
         n_traces = len(self.enabled)
         copy = StructuralEstimate(RopeStructure(ropes=(), rest_lengths=()), n_copies * n_traces, self.alpha, self.beta,
                                   emit_temporary=self.emit_temporary)
-        copy.enabled = np.tile(self.enabled, n_copies)
+        on = np.ones(n_copies, dtype=bool) if copies_enabled is None else np.asarray(copies_enabled, dtype=bool)
+        copy.enabled = np.tile(self.enabled, n_copies) & np.repeat(on, n_traces)
         shift = np.repeat(np.arange(n_copies) * n_traces, n_traces)
         for name in ("adjacent", "across_from", "across_to"):
             column = np.tile(getattr(self, name), n_copies)

@@ -23,9 +23,11 @@ refused, unless trading locations with the suspect's neighbour on the
 other side fits the rope (two neighbours swapped as it folded, 3.4.2:
 dangling-ropes seed 12 98.8 -> 99.98 %); a trace in a gap for longer than
 the small gaps of 3.4.3 (``anchor_after_frames``) is found again only next to a found
-neighbour; and optionally (``bridge_gaps``) a trace in a gap is searched
-for at eq. 3.10's blend of its velocity and its rope neighbours (3.4.5
-without temporary markers).
+neighbour; and (``bridge_gaps``) a trace in a gap is searched for at eq.
+3.10's blend of its velocity and its rope neighbours (3.4.5 without
+temporary markers) -- by default only in the first of the consensus
+labelings (``consensus_bridge``), whose finds then contradict the others'
+latches.
 A trace found again restarts its differences from that sample.
 """
 from __future__ import annotations
@@ -102,6 +104,10 @@ class TrackParams:
     bridge_gaps: bool = field(
         default=False,  # eq. 3.10 for every rope trace in a gap: more recall, but measured less accurate on the rigs
         metadata={"help": "steer the search for a marker in a gap by its rope neighbours (eq. 3.10)"})
+    consensus_bridge: bool = field(
+        default=True,  # dangling-ropes seeds 1-20: 16 -> 18 of 20 at >= 99.9 %, worst 97.24 -> 98.51 % (tools/bench_track.py)
+        metadata={"help": "with consensus: the first labeling bridges gaps (eq. 3.10), so a lost marker it finds again "
+                          "and another labeling gave to a wrong trace is disputed, not kept"})
     stretch_gate: float = field(
         default=0.15,  # eq. 3.4 alpha, [0.1, 0.15]: a rope does not stretch, so such a match is wrong
         metadata={"help": "eq. 3.4: refuse a match that stretches a rope segment beyond (1 + this) x rest; 0 = off"})
@@ -151,13 +157,18 @@ class TrackParams:
         ``self``, the same with the neighbouring order (3 for 2, else 2) and
         the same with the other conflict rule (``conflicts`` for ``nearest``,
         else ``nearest``): variants whose rare wrong choices (3.6) fall on
-        different frames.
+        different frames. With ``consensus_bridge`` the first of them bridges
+        gaps (eq. 3.10): it finds a lost marker again by its rope neighbours
+        where the others, going by velocity alone, can give that marker to a
+        trace of another rope that passed close (a latch); there the
+        labelings contradict each other.
         """
         if not self.consensus:
             return (self,)
         other_order = 3 if self.order == 2 else 2
         other_rule = "conflicts" if self.assignment == "nearest" else "nearest"
-        return (self, replace(self, order=other_order), replace(self, assignment=other_rule))
+        first = replace(self, bridge_gaps=self.bridge_gaps or self.consensus_bridge)
+        return (first, replace(self, order=other_order), replace(self, assignment=other_rule))
 
     def stationary_frame_count(self, rate: float, n_frames: int) -> int:
         """Frames in the stationary prefix at ``rate`` Hz, at least 1 and at most ``n_frames``."""
@@ -238,7 +249,7 @@ def unused_frames(frames: UnlabeledFrames, is_used: np.ndarray) -> tuple[Unlabel
 
 
 # parameters the variants of one lockstep pass may differ in; the loop shares all the others
-VARIANT_FIELDS = ("order", "assignment")
+VARIANT_FIELDS = ("order", "assignment", "bridge_gaps")
 
 
 def _check_variants(variants: Sequence[TrackParams]) -> None:
@@ -258,6 +269,7 @@ def track_from_prefix(
     segments: tuple[np.ndarray, np.ndarray] | None = None,
     anchor_both_sides: bool = False,
     body_links: tuple[np.ndarray, np.ndarray] | None = None,
+    bridged: Sequence[bool] | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> list[tuple[np.ndarray, np.ndarray | None, np.ndarray | None]]:
     """Label every frame after the prefix by forward-differencing prediction (second round, 3.4.1).
@@ -297,6 +309,8 @@ def track_from_prefix(
         only where the distances to all its linked traces are within
         ``stretch_gate`` of the prefix's (both ways: a body does not
         stretch or shrink); without links it is not found again.
+    bridged : sequence of bool, optional
+        Per variant, whether ``temporary`` steers it (all of them when None).
     progress : callable, optional
         Called with the number of frames done since the last call.
 
@@ -329,7 +343,8 @@ def track_from_prefix(
                                  (n_variants, 1))
     n_history, gap_length, n_temporary = order_of.copy(), np.zeros(n_all, np.int64), np.zeros(n_all, np.int64)
     residual = np.zeros((max_order, n_all))  # running mean squared miss of each order (adaptive_order), m^2
-    temporary = (temporary or StructuralEstimate(RopeStructure(ropes=(), rest_lengths=()), n_traces)).repeated(n_variants)
+    temporary = (temporary or StructuralEstimate(RopeStructure(ropes=(), rest_lengths=()), n_traces)).repeated(
+        n_variants, bridged)
     pairs, limits = np.zeros((0, 2), dtype=np.int64), np.zeros(0)
     if segments is not None and len(segments[0]) and params.stretch_gate > 0:
         # squared limits, compared with squared lengths; the pairs repeat in every variant's block
@@ -550,13 +565,14 @@ def track_markers(
         require(all(int(r.max(initial=-1)) < clusters.n_traces for r in structure.ropes), ParameterError,
                 f"the rope structure names trace columns beyond the {clusters.n_traces} prefix traces")
         segments = structure.segments()
-        if params.bridge_gaps:
-            bridge = StructuralEstimate(structure, clusters.n_traces)
     if progress is not None:
         progress(n_prefix)
     variants = params.consensus_variants() if consensus else (params,)
+    bridged = [variant.bridge_gaps for variant in variants]
+    if structure is not None and any(bridged):
+        bridge = StructuralEstimate(structure, clusters.n_traces)
     runs = track_from_prefix(work, variants, clusters.source, clusters.means, temporary=bridge,
-                             segments=segments, progress=progress)
+                             segments=segments, bridged=bridged, progress=progress)
     source, disputed = runs[0][0], np.zeros(0, dtype=np.int64)
     if len(runs) > 1:
         source, disputed = agree_sources(np.stack([run[0] for run in runs]), work.n_points)
