@@ -15,6 +15,7 @@ import pytest
 from nrusd.capture.model import CaptureMeta, LabeledTraces, Provenance, UnlabeledFrames
 from nrusd.errors import CaptureContentError, ParameterError
 from nrusd.eval.track_scenes import RATE, real_rope_capture, swinging_ropes
+from nrusd.rope.structure import RopeStructure
 from nrusd.track import (
     RopeSelection,
     TrackParams,
@@ -29,7 +30,11 @@ from nrusd.track import (
     track_rope_and_actor,
 )
 from nrusd.track.forward_difference import predict_series
-from nrusd.track.structure import order_along_rope
+from nrusd.track.structure import (
+    order_along_rope,
+    rest_lengths_in_motion,
+    unbend_rest_lengths,
+)
 from nrusd.track.tracker import (
     CAPTURED_CODES,
     agree_on,
@@ -373,6 +378,31 @@ def test_order_along_a_rope_hanging_in_a_u_does_not_zig_zag_across_its_arms():
     assert list(isotropic) not in (list(range(len(rest))), list(range(len(rest)))[::-1])
 
 
+def test_a_segment_bent_at_rest_gets_its_ropes_median_rest_length():
+    rope = RopeStructure.from_positions([np.arange(10)], U_SHAPED_ROPE)
+    chords = rope.rest_lengths[0]
+    assert chords[4] < 0.13 and np.all(np.delete(chords, 4) > 0.24)  # the U's bottom chord
+    unbent = unbend_rest_lengths(rope, TrackParams().bent_rest_ratio).rest_lengths[0]
+    assert unbent[4] == pytest.approx(np.median(chords)) and unbent[4] == pytest.approx(0.25, abs=0.002)
+    np.testing.assert_array_equal(np.delete(unbent, 4), np.delete(chords, 4))
+    np.testing.assert_array_equal(unbend_rest_lengths(rope, 0.0).rest_lengths[0], chords)
+    short = RopeStructure.from_positions([np.arange(3)], U_SHAPED_ROPE[3:6])  # two segments: no median to go by
+    np.testing.assert_array_equal(unbend_rest_lengths(short, 0.9).rest_lengths[0], short.rest_lengths[0])
+    with pytest.raises(ParameterError, match="bent_rest_ratio"):
+        TrackParams(bent_rest_ratio=1.0)
+
+
+def test_rest_lengths_rise_to_the_chords_a_rope_shows_in_motion_and_never_fall():
+    rope = RopeStructure(ropes=(np.arange(4),), rest_lengths=(np.array([0.1, 0.2, 0.2]),))
+    positions = np.zeros((200, 4, 3))
+    positions[:, 1, 1] = np.linspace(0.1, 0.15, 200)  # segment 0 shows chords up to 0.15 m
+    positions[:, 2, 1] = positions[:, 1, 1] + 0.1  # segment 1 only 0.1 m: its rest stays 0.2
+    positions[:, 3] = np.nan  # segment 2 never seen
+    raised = rest_lengths_in_motion(rope, positions, 0.99).rest_lengths[0]
+    assert raised[0] == pytest.approx(np.quantile(positions[:, 1, 1], 0.99))
+    np.testing.assert_array_equal(raised[1:], [0.2, 0.2])
+
+
 def test_jump_rope_structure_is_the_true_rope_order():
     from nrusd.capture.rigs import make_scene
 
@@ -399,6 +429,26 @@ def separated_jump_rope(seed: int):
     separated = track_rope_and_actor(scene.frames, TrackParams(stationary_seconds=scene.stationary_frames / scene.rate),
                                      selection)
     return tuple(score_labeling(part.source, scene.frames.labels).accuracy for part in (separated.rope, separated.actor))
+
+
+def test_the_jump_rope_chain_leaves_no_segment_stretched_where_the_truth_is_not():
+    from nrusd.capture.rigs import make_scene
+    from nrusd.eval.traces import evaluate_traces
+    from nrusd.repair.gaps import GapParams
+    from nrusd.track.pipeline import RopeParams, reconstruct_ropes
+
+    # seed 2: the U's bottom chord (0.12 m) as rest length refused its markers as the rope opened, and
+    # the fill between two found neighbours then stretched the next segment for 32 frames
+    scene = make_scene("jump-rope", seed=2, duration=10.0)
+    rope = np.nonzero(scene.rope_of_trace >= 0)[0]
+    rest = scene.truth.positions[0][rope]
+    selection = RopeSelection(region=tuple(rest.min(0) - 0.05) + tuple(rest.max(0) + 0.05))
+    params = RopeParams(track=TrackParams(stationary_seconds=scene.stationary_frames / scene.rate),
+                        gaps=GapParams(method="midpoint"))
+    result = reconstruct_ropes(scene.frames, params, rope_selection=selection)
+    scores = evaluate_traces(result.traces, scene.truth, result.structure)
+    assert scores["stretch"]["stretched_where_truth_is_not"] == 0
+    assert result.report["labeling"]["accuracy"] >= 0.99
 
 
 def test_lost_jump_rope_traces_are_found_again_only_between_found_neighbours():

@@ -12,7 +12,7 @@ the same with one tracker (``--no-consensus``). ``chain_midpoint`` is the chain 
 midpoint-displacement gap filler (``--gap-method midpoint``) instead of the
 default constrained one. Single core: run with OMP_NUM_THREADS=1.
 
-``--accuracy``: labeling accuracy on the rigs' scenes (several seeds,
+``--accuracy``: labeling accuracy on the rigs' rope scenes (several seeds,
 ``--seeds``) and on the real ropes of ../shared/data/deform-rope (made
 unlabeled as in the tests), with the rope recall: the share of the true
 rope markers' locations kept in their own trace (actor markers excluded),
@@ -144,7 +144,8 @@ def bench_accuracy(duration: float, seeds: list[int], adaptive: bool) -> None:
     chains = {}  # (scene, labeling) -> chain accuracy per seed
     print("scene           seed  dur  labeling            tracker acc  chain acc  rope recall  swaps left  "
           "stretched (truth not)  converged")
-    for name in ("dangling-ropes", "jump-rope", "dropping-rope"):
+    stretched = {}  # (scene, labeling) -> segment-frames stretched where the truth is not, per seed
+    for name in ("dangling-ropes", "jump-rope", "dropping-rope", "ribbon"):
         for seed in seeds:
             scene = make_scene(name, seed=seed, duration=duration)
             rope_markers = np.nonzero(scene.rope_of_trace >= 0)[0]
@@ -160,6 +161,7 @@ def bench_accuracy(duration: float, seeds: list[int], adaptive: bool) -> None:
                 chain, recall = rope_scores(match_source(result.traces, scene.frames), scene.frames.labels, rope_markers)
                 scores = evaluate_traces(result.traces, scene.truth, result.structure)
                 chains.setdefault((name, label), []).append(chain)
+                stretched.setdefault((name, label), []).append(scores["stretch"]["stretched_where_truth_is_not"])
                 print(f"{name:15s} {seed:4d} {duration:4.0f}  {label:18s}  {tracker:11.5f}  {chain:9.5f}  {recall:11.4f}  "
                       f"{scores['swaps_left']:10d}  {scores['stretch']['stretched_where_truth_is_not']:21d}  "
                       f"{result.report['converged']}")
@@ -177,8 +179,11 @@ def bench_accuracy(duration: float, seeds: list[int], adaptive: bool) -> None:
 
     for (name, label), values in chains.items():
         target = TARGETS.get(name, 0.99)
+        over = stretched.get((name, label), [])
         print(f"summary {name:15s} {label:18s}: chain accuracy mean {np.mean(values):.5f} min {np.min(values):.5f}, "
-              f"{sum(v >= target for v in values)} of {len(values)} >= {target:.1%}")
+              f"{sum(v >= target for v in values)} of {len(values)} >= {target:.1%}"
+              + (f"; stretched where the truth is not: {sum(over)} segment-frames, on {sum(v > 0 for v in over)} of "
+                 f"{len(over)} seeds" if over else ""))
 
 
 # issue 3's labeling accuracy targets: dangling ropes 99.9 %, the jump rope with an actor and real ropes 99 %

@@ -19,8 +19,10 @@ class RopeStructure:
         marker axis) in order along the rope, from its anchored or first end.
     rest_lengths : tuple of (K_r - 1,) float64
         Rest length in metres of each segment between consecutive markers
-        (from the stationary prefix, 3.4.1, or given by the user); the
-        stretch test of eq. 3.4 compares against these.
+        (from the stationary prefix, 3.4.1, or given by the user; the chain
+        raises prefix lengths where a segment hangs bent at rest or shows
+        longer chords in motion, :mod:`nrusd.track.structure`); the stretch
+        test of eq. 3.4 compares against these.
     """
 
     ropes: tuple[np.ndarray, ...]

@@ -17,7 +17,10 @@ first round of clustering), or the user's ropes are mapped onto the prefix
 traces; the second round is then steered by it (gap bridging with eq. 3.10
 and the stretch gate of eq. 3.4, see :func:`track_markers`) -- by default
 three variants of it in one lockstep pass, keeping only the samples they
-agree on (``TrackParams.consensus``).
+agree on (``TrackParams.consensus``). A rope does not stretch (3.4.2), so
+before repair the rest lengths the prefix gave rise to the chords the
+tracked markers show in motion (``rest_quantile``; lengths the user gives
+are kept).
 """
 from __future__ import annotations
 
@@ -36,7 +39,11 @@ from nrusd.repair.swaps import SwapParams, repair_swaps
 from nrusd.repair.unused import UnusedParams, add_unused
 from nrusd.rope.structure import RopeStructure
 from nrusd.track.actor import RopeSelection, track_rope_and_actor
-from nrusd.track.structure import infer_rope_structure, structure_from_ids
+from nrusd.track.structure import (
+    infer_rope_structure,
+    rest_lengths_in_motion,
+    structure_from_ids,
+)
 from nrusd.track.tracker import (
     CAPTURED_CODES,
     TrackParams,
@@ -73,6 +80,10 @@ class RopeParams:
     max_noise_share: float = field(
         default=0.01,  # unused locations at a rope's filled samples, per rope sample: data it may still miss
         metadata={"help": "... and at most this many unused locations lie at its filled samples per rope sample"})
+    rest_quantile: float = field(
+        default=0.99,  # a rope does not stretch (3.4.2); the top 1 % of chords may hold a wrong label
+        metadata={"help": "rest lengths the prefix gives are raised to this quantile of the tracked chords "
+                          "(a rope bent between two markers at rest); 0 = the prefix's alone; user lengths are kept"})
     max_stretch_share: float = field(
         default=0.001,  # eq. 3.4: stretching is the symptom of swaps; allow one segment-frame in 1000
         metadata={"help": "... and at most this share of its segment-frames is stretched (eq. 3.4)"})
@@ -84,7 +95,7 @@ class RopeParams:
                 f"swap_method must be one of {', '.join(SWAP_METHODS)}, got {self.swap_method!r}")
         require(isinstance(self.max_rounds, int) and self.max_rounds >= 1, ParameterError,
                 f"max_rounds must be a whole number >= 1, got {self.max_rounds!r}")
-        for name in ("max_gap_share", "max_noise_share", "max_stretch_share"):
+        for name in ("max_gap_share", "max_noise_share", "max_stretch_share", "rest_quantile"):
             value = getattr(self, name)
             require(np.isfinite(value) and 0 <= value <= 1, ParameterError, f"{name} must be in [0, 1], got {value!r}")
 
@@ -232,7 +243,8 @@ def label_ropes(
     work, _, n_prefix, clusters = start_tracking(frames, params, reverse)
     prefix = assemble_result(work.slice_frames(0, n_prefix), clusters.source, n_prefix).traces  # in processing order
     if user_ropes is not None:
-        structure = structure_from_ids(prefix, user_ropes["ropes"], n_prefix, rest_lengths=user_ropes.get("rest_lengths"))
+        structure = structure_from_ids(prefix, user_ropes["ropes"], n_prefix, rest_lengths=user_ropes.get("rest_lengths"),
+                                       bent_rest_ratio=params.bent_rest_ratio)
     else:
         structure = infer_rope_structure(prefix, n_prefix, params)
     steered = track_markers(frames, params, reverse=reverse, structure=structure, consensus=True, progress=progress)
@@ -286,6 +298,8 @@ def reconstruct_ropes(
     # 3.4.5: temporary markers only carry the segmentation through noise; the rope itself
     # is then rebuilt by repairing swaps and gaps and adding unused data
     traces = _drop_fills(tracked.traces)
+    if params.rest_quantile > 0 and not (user_ropes or {}).get("rest_lengths"):
+        structure = rest_lengths_in_motion(structure, traces.positions, params.rest_quantile)
     # Locations the consensus trackers contradict each other on stay out of 3.4.4: added back by
     # nearest neighbour they repeat the ambiguity that split the trackers (measured on the real
     # rope DLO1/62: 94 of the 301 locations 3.4.4 added back went to the wrong trace; since then 3.4.4's own

@@ -39,6 +39,29 @@ def rest_positions(traces: LabeledTraces, stationary_frames: int, *, at_end: boo
     return np.where(counts[:, None] > 0, total / np.maximum(counts, 1)[:, None], np.nan)
 
 
+def rest_lengths_in_motion(structure: RopeStructure, positions: np.ndarray, quantile: float) -> RopeStructure:
+    """The structure with each rest length raised to the ``quantile`` of its segment's chords in ``positions (F, M, 3)``.
+
+    A rope does not stretch (3.4.2), so a segment's length is at least its
+    chord in every frame; the prefix gives only the chord at rest, which is
+    shorter where the rope hangs bent between two markers (the bottom of a
+    U-shaped jump rope: 0.12 m for markers 0.20 m apart along it). A
+    quantile below 1 leaves the rare wrong label out. Segments never seen
+    with both markers keep their prefix length.
+    """
+    pairs, rest = structure.segments()
+    if not len(pairs):
+        return structure
+    chords = np.linalg.norm(positions[:, pairs[:, 0]] - positions[:, pairs[:, 1]], axis=-1)  # (F, S), NaN in gaps
+    seen = np.isfinite(chords).any(axis=0)
+    in_motion = np.full(len(rest), -np.inf)
+    if seen.any():
+        in_motion[seen] = np.nanquantile(chords[:, seen], quantile, axis=0)
+    sizes = [len(rope) - 1 for rope in structure.ropes]
+    return RopeStructure(ropes=structure.ropes,
+                         rest_lengths=tuple(np.split(np.maximum(rest, in_motion), np.cumsum(sizes)[:-1])))
+
+
 def order_along_rope(rest: np.ndarray, hang_weight: float = 1.0) -> np.ndarray:
     """Order of ``rest (K, 3)`` marker positions along one rope by a minimum spanning path.
 
@@ -104,7 +127,26 @@ def structure_from_rest(rest: np.ndarray, columns: np.ndarray, params) -> RopeSt
         members = np.nonzero(group == g)[0]
         ropes.append(columns[members[order_along_rope(points[members], params.hang_weight)]])
     ropes.sort(key=lambda rope: (round(float(rest[rope[0], 0]), 4), round(float(rest[rope[0], 2]), 4), int(rope[0])))
-    return RopeStructure.from_positions(ropes, rest)
+    return unbend_rest_lengths(RopeStructure.from_positions(ropes, rest), params.bent_rest_ratio)
+
+
+def unbend_rest_lengths(structure: RopeStructure, ratio: float) -> RopeStructure:
+    """The structure with the rest length of every segment bent at rest raised to its rope's median.
+
+    A segment shorter at rest than ``ratio`` times the median segment of
+    its rope (of three or more) hangs bent between its two markers, and its
+    chord understates the rope between them: the lowest segment of the
+    U-shaped jump rope (3.3) is 0.12 m at rest and reaches 0.20 m in
+    motion, where the others are 0.25 m. Its chord as rest length would make
+    eq. 3.4 call every straightening a stretch. 0 leaves all as they are.
+    """
+    if ratio <= 0:
+        return structure
+    lengths = []
+    for rest in structure.rest_lengths:
+        median = np.median(rest) if len(rest) >= 3 else 0.0
+        lengths.append(np.where(rest < ratio * median, median, rest))
+    return RopeStructure(ropes=structure.ropes, rest_lengths=tuple(lengths))
 
 
 def infer_rope_structure(
@@ -144,6 +186,7 @@ def structure_from_ids(
     *,
     rest_lengths: list[list[float]] | None = None,
     at_end: bool = False,
+    bent_rest_ratio: float = 0.0,
 ) -> RopeStructure:
     """Ropes, order and optionally rest lengths given by the user, as lists of trace ids.
 
@@ -156,6 +199,8 @@ def structure_from_ids(
         Prefix used for rest lengths the user does not give.
     rest_lengths : list of list of float, optional
         Per rope, the ``K_r - 1`` segment rest lengths in metres.
+    bent_rest_ratio : float
+        For prefix rest lengths: :func:`unbend_rest_lengths`' ratio.
     """
     column_of = {int(i): c for c, i in enumerate(traces.ids)}
     ropes = []
@@ -168,7 +213,7 @@ def structure_from_ids(
                 f"need rest lengths for {len(ropes)} ropes, got {len(rest_lengths)}")
         return RopeStructure(ropes=tuple(ropes), rest_lengths=tuple(np.asarray(l, float) for l in rest_lengths))
     rest = rest_positions(traces, stationary_frames, at_end=at_end)
-    return RopeStructure.from_positions(ropes, rest)
+    return unbend_rest_lengths(RopeStructure.from_positions(ropes, rest), bent_rest_ratio)
 
 
 class StructuralEstimate:

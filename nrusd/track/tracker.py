@@ -111,6 +111,10 @@ class TrackParams:
     stretch_gate: float = field(
         default=0.15,  # eq. 3.4 alpha, [0.1, 0.15]: a rope does not stretch, so such a match is wrong
         metadata={"help": "eq. 3.4: refuse a match that stretches a rope segment beyond (1 + this) x rest; 0 = off"})
+    bent_rest_ratio: float = field(
+        default=0.6,  # the jump rope's lowest segment is 0.49 of the others at rest; straight ropes' are all alike
+        metadata={"help": "a segment shorter at rest than this share of its rope's median segment hangs bent: its rest "
+                          "length is the median (a U-shaped rope); 0 = prefix lengths as they are"})
     hang_weight: float = field(
         default=0.5,  # 3.3: ropes hang vertically in the prefix, so vertical neighbours link first
         metadata={"help": "weight of vertical distance when grouping prefix markers into ropes (1 = isotropic)"})
@@ -145,6 +149,8 @@ class TrackParams:
                 f"assignment must be one of {', '.join(ASSIGNMENTS)}, got {self.assignment!r}")
         require(np.isfinite(self.stretch_gate) and self.stretch_gate >= 0, ParameterError,
                 f"stretch_gate must be >= 0, got {self.stretch_gate}")
+        require(np.isfinite(self.bent_rest_ratio) and 0 <= self.bent_rest_ratio < 1, ParameterError,
+                f"bent_rest_ratio must be in [0, 1), got {self.bent_rest_ratio}")
         require(np.isfinite(self.hang_weight) and self.hang_weight > 0, ParameterError,
                 f"hang_weight must be positive, got {self.hang_weight}")
         require(self.n_ropes >= 0, ParameterError, f"n_ropes must be >= 0, got {self.n_ropes}")
