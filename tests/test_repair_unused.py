@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 from test_repair_stretch import make_swinging_ropes
 
-from nrusd.capture.model import LabeledTraces, Provenance, UnlabeledFrames
+from nrusd.capture.model import CaptureMeta, LabeledTraces, Provenance, UnlabeledFrames
 from nrusd.errors import CaptureContentError, ParameterError
-from nrusd.repair.unused import UnusedParams, add_unused
+from nrusd.repair.unused import UnusedParams, add_unused, switch_at_passes
+from nrusd.rope.structure import RopeStructure
 
 
 def cloud(n_frames: int, points: dict[int, list[np.ndarray]], meta) -> UnlabeledFrames:
@@ -82,7 +83,7 @@ def test_unused_frames_must_match_the_traces(ropes):
 
 @pytest.mark.parametrize("changes", [{"alpha": 2.0}, {"max_distance": 0.0}, {"max_prediction_error": 0.0},
                                      {"max_rounds": 0}, {"max_fill_error": -0.01}, {"max_fill_error": np.nan},
-                                     {"min_fill_run": 0}])
+                                     {"min_fill_run": 0}, {"min_pass_distance": -1.0}, {"pass_gain": 0.5}])
 def test_bad_unused_parameters_name_the_parameter(changes):
     with pytest.raises(ParameterError, match=next(iter(changes))):
         UnusedParams(**changes)
@@ -170,3 +171,47 @@ def test_inside_a_gap_nothing_is_taken_where_it_is_ambiguous_or_the_fill_extrapo
     traces, points = _hidden_then_back_elsewhere(truth, middle, slice(60, 80), 196)
     short, _ = add_unused(traces, cloud(truth.n_frames, points, truth.meta), structure, estimate=truth.positions)
     assert (short.provenance[60:, middle] == Provenance.MISSING).all()
+
+
+def _passing_marker_scene(marker_seen_after_the_run: bool):
+    """A rope end that took a passing marker at frame 40 and lost it at 55, where it would stretch the rope.
+
+    Three markers hang 0.2 m apart; the end drifts 1 mm per frame along x.
+    The passing marker starts where the end is at frame 40 and moves 1 cm
+    per frame the other way, beyond eq. 3.4's limit from frame 55. Returns
+    (traces, unused, structure, the end's true path (F, 3)).
+    """
+    n_frames, t = 100, np.arange(100)
+    meta = CaptureMeta(rate=100.0, source_format="synthetic")
+    true_end = np.column_stack([0.001 * t, np.full(n_frames, 1.6), np.zeros(n_frames)])
+    passing = true_end[40] + np.column_stack([-0.01 * (t - 40), np.zeros(n_frames), np.zeros(n_frames)])
+    positions = np.zeros((n_frames, 3, 3))
+    positions[:, 0, 1], positions[:, 1, 1] = 2.0, 1.8
+    positions[:, 2] = true_end
+    positions[40:55, 2] = passing[40:55]
+    positions[55:, 2] = np.nan
+    structure = RopeStructure((np.arange(3),), (np.array([0.2, 0.2]),))
+    points = {f: [true_end[f]] + ([passing[f]] if f >= 55 and marker_seen_after_the_run else []) for f in range(40, n_frames)}
+    return LabeledTraces.from_positions(positions, meta), cloud(n_frames, points, meta), structure, true_end
+
+
+def test_a_trace_switches_at_a_pass_to_its_marker_when_its_run_ends_stretching_the_rope():
+    traces, unused, structure, true_end = _passing_marker_scene(marker_seen_after_the_run=True)
+    switched, left, given_up = switch_at_passes(traces, unused, structure)
+    np.testing.assert_array_equal(switched.positions[40:, 2], true_end[40:])
+    assert (switched.provenance[40:, 2] == Provenance.RECOVERED_UNUSED).all()
+    assert given_up[40:55, 2].all() and given_up.sum() == 15  # the passing marker's run is unused data again
+    assert left.n_points == 45 and np.allclose(left.positions[:, 0], -0.01 * np.arange(15, 60) + 0.04)
+    np.testing.assert_array_equal(switched.positions[:40], traces.positions[:40])
+
+
+def test_no_switch_where_the_run_just_ends_or_the_other_way_is_no_longer():
+    # the passing marker hidden from frame 55: nothing shows the run was the wrong one
+    traces, unused, structure, _ = _passing_marker_scene(marker_seen_after_the_run=False)
+    switched, left, given_up = switch_at_passes(traces, unused, structure)
+    assert not given_up.any() and left.n_points == unused.n_points
+    np.testing.assert_array_equal(switched.positions, traces.positions)
+    # the way through the unused data (60 frames) must last pass_gain times as long as the run it replaces (15)
+    traces, unused, structure, _ = _passing_marker_scene(marker_seen_after_the_run=True)
+    _, _, given_up = switch_at_passes(traces, unused, structure, UnusedParams(pass_gain=4.5))
+    assert not given_up.any()

@@ -24,6 +24,11 @@ is found again there, and grows out like a gap end. It finds markers that
 were hidden for a while and came back elsewhere, which gap ends never
 reach (dangling-ropes seeds 1-20: 785 found, none wrong; with what grows
 from them, recall up 0.5 points on average and up to 2).
+
+A third (:func:`switch_at_passes`) undoes a tracker's wrong turn where two
+markers passed close: a trace whose run ends where its marker is still in
+view but would stretch the rope goes back to the pass and takes the unused
+way on from there, if that lasts much longer.
 """
 from __future__ import annotations
 
@@ -47,6 +52,8 @@ class UnusedParams:
     max_prediction_error: float = field(default=0.015, metadata={"help": "metres: farthest an unused location may be from the trace's constant-velocity prediction (eq. 3.1, s = 2); inf turns the gate off"})  # an acceleration of 150 m/s^2 at 100 Hz; below the tightest real marker spacing (2.2 cm, DLO1)
     max_rounds: int = field(default=10000, metadata={"help": "most passes over the gap ends"})  # 3.4.4 "until no more unused data is added"
     max_fill_error: float = field(default=0.02, metadata={"help": "metres: inside a gap, farthest an unused location may be from the previous round's fill to be found again there; 0 turns it off"})  # the midpoint fill's mean error on long rope gaps is about 2 cm (tools/bench_gapfill.py)
+    min_pass_distance: float = field(default=0.03, metadata={"help": "metres: an unused location this close to a rope trace's sample is a pass (minDist of 3.4.2) where the trace may switch to it"})  # 3.4.2 minDist
+    pass_gain: float = field(default=2.0, metadata={"help": "a trace switches at a pass to a continuation through the unused data this many times as long as its own run"})  # a wrong run ends soon; the true marker goes on
     min_fill_run: int = field(default=5, metadata={"help": "frames: fewest consecutive gap frames such locations must cover, linked frame to frame within max_distance"})  # 3.4.3: gaps under 5 frames are small
 
     def __post_init__(self) -> None:
@@ -59,6 +66,10 @@ class UnusedParams:
                 f"max_rounds must be a whole number >= 1, got {self.max_rounds!r}")
         require(np.isfinite(self.max_fill_error) and self.max_fill_error >= 0, ParameterError,
                 f"max_fill_error must be a distance in metres >= 0, got {self.max_fill_error!r}")
+        require(np.isfinite(self.min_pass_distance) and self.min_pass_distance >= 0, ParameterError,
+                f"min_pass_distance must be a distance in metres >= 0, got {self.min_pass_distance!r}")
+        require(np.isfinite(self.pass_gain) and self.pass_gain >= 1, ParameterError,
+                f"pass_gain must be >= 1, got {self.pass_gain!r}")
         require(isinstance(self.min_fill_run, int) and self.min_fill_run >= 1, ParameterError,
                 f"min_fill_run must be a whole number of frames >= 1, got {self.min_fill_run!r}")
 
@@ -259,11 +270,128 @@ def add_unused(
         if not added_frames:
             break
         frames, columns, references = _new_gap_ends(present, np.array(added_frames), np.array(added_columns))
-    frame_of = unused.frame_of_point()[available]
-    remaining = UnlabeledFrames(
-        positions=unused.positions[available],
+    return traces.replace(positions=positions, provenance=provenance), _subset(unused, available)
+
+
+def _subset(unused: UnlabeledFrames, keep: np.ndarray) -> UnlabeledFrames:
+    """The locations of ``unused`` where ``keep (P,)`` is True."""
+    frame_of = unused.frame_of_point()[keep]
+    return UnlabeledFrames(
+        positions=unused.positions[keep],
         frame_offsets=np.concatenate([[0], np.cumsum(np.bincount(frame_of, minlength=unused.n_frames))]),
         meta=unused.meta,
-        labels=None if unused.labels is None else unused.labels[available],
+        labels=None if unused.labels is None else unused.labels[keep],
     )
-    return traces.replace(positions=positions, provenance=provenance), remaining
+
+
+def switch_at_passes(
+    traces: LabeledTraces,
+    unused: UnlabeledFrames | None,
+    structure: RopeStructure,
+    params: UnusedParams = UnusedParams(),
+) -> tuple[LabeledTraces, UnlabeledFrames | None, np.ndarray]:
+    """Let a rope trace follow the unused location it passed, where that carries it much further (3.4.2 with 3.4.4).
+
+    Where two markers pass close, a tracker can go on with the wrong one:
+    a rope end follows another rope's end whose own trace was lost, no
+    segment stretches, and its own marker's locations are left unused. It
+    shows afterwards: the wrong run ends soon (the other marker moves away,
+    eq. 3.4 refuses it) and the trace is lost, while its marker goes on in
+    the unused data. At every frame ``f`` where an unused location lies
+    within ``min_pass_distance`` of a rope trace's sample, the trace's
+    continuation through the unused data from that location (eq. 3.9 frame
+    after frame, within ``max_distance``, the constant-velocity prediction
+    within ``max_prediction_error``, no segment over the limit) is compared
+    with its run from ``f``: the trace switches to it if it lasts at least
+    ``pass_gain`` times as long and ``min_fill_run`` frames longer.
+
+    Returns
+    -------
+    (LabeledTraces, UnlabeledFrames or None, (F, M) bool)
+        The traces (new samples ``RECOVERED_UNUSED``), the locations still
+        unused, and the samples the traces gave up (unused data again).
+    """
+    given_up = np.zeros(traces.provenance.shape, dtype=bool)
+    pairs, rest = structure.segments()
+    if unused is None or unused.n_points == 0 or not len(pairs):
+        return traces, unused, given_up
+    positions = traces.positions.copy()
+    provenance = traces.provenance.copy()
+    present = provenance != Provenance.MISSING
+    limit = (1.0 + params.alpha) * rest
+    incident = segments_of_traces(structure, traces.n_markers)
+    on_rope = structure.rope_of_trace(traces.n_markers) >= 0
+    n_frames = traces.n_frames
+    unused_frame = unused.frame_of_point()
+    separation = 10.0 * params.max_distance + 1e3
+    tree = cKDTree(np.column_stack([unused.positions, unused_frame * separation]))
+    available = np.ones(unused.n_points, dtype=bool)
+
+    def fits(frame: int, col: int, point: np.ndarray) -> bool:
+        for s in incident[col]:
+            other = pairs[s, 1] if pairs[s, 0] == col else pairs[s, 0]
+            if present[frame, other] and np.linalg.norm(point - positions[frame, other]) > limit[s]:
+                return False
+        return True
+
+    def continuation(frame: int, col: int, first: int) -> list[int]:
+        """Unused locations that carry ``col`` on from ``frame``, starting with ``first``."""
+        chain, previous, before = [first], positions[frame - 1, col], positions[frame - 2, col]
+        point = unused.positions[first]
+        for g in range(frame + 1, n_frames):
+            before, previous = previous, point
+            predicted = 2.0 * previous - before  # eq. 3.1, s = 2
+            lo, hi = unused.frame_offsets[g], unused.frame_offsets[g + 1]
+            best, best_error = -1, params.max_prediction_error
+            for p in range(lo, hi):
+                error = np.linalg.norm(unused.positions[p] - predicted)
+                if (available[p] and error <= best_error and np.linalg.norm(unused.positions[p] - previous) <= params.max_distance
+                        and fits(g, col, unused.positions[p])):
+                    best, best_error = p, error
+            if best < 0:
+                break
+            chain.append(best)
+            point = unused.positions[best]
+        return chain
+
+    def refuted(end: int, col: int) -> bool:
+        """The marker of ``col``'s run that stops at ``end`` is still there, and would stretch the rope."""
+        if end >= n_frames or end < 2:
+            return False
+        predicted = 2.0 * positions[end - 1, col] - positions[end - 2, col]
+        lo, hi = unused.frame_offsets[end], unused.frame_offsets[end + 1]
+        there = [p for p in range(lo, hi) if np.linalg.norm(unused.positions[p] - predicted) <= params.max_prediction_error
+                 and np.linalg.norm(unused.positions[p] - positions[end - 1, col]) <= params.max_distance]
+        return bool(there) and not any(fits(end, col, unused.positions[p]) for p in there)
+
+    # runs of three or more samples that stop before the session does, at frame `end`
+    end_frame, end_column = np.nonzero(present[2:-1] & present[1:-2] & present[:-3] & ~present[3:] & on_rope[None, :])
+    for end, col in zip((end_frame + 3).tolist(), end_column.tolist()):
+        if not refuted(end, col):
+            continue
+        start = end - int(np.argmin(present[end - 1::-1, col])) if not present[:end, col].all() else 0
+        frames = np.arange(max(start, 2), end)
+        passes = tree.query_ball_point(np.column_stack([positions[frames, col], frames * separation]),
+                                       params.min_pass_distance)
+        for frame, near in zip(frames.tolist(), passes):
+            predicted = 2.0 * positions[frame - 1, col] - positions[frame - 2, col]
+            chain = []
+            for first in near:
+                if (available[first] and np.linalg.norm(unused.positions[first] - predicted) <= params.max_prediction_error
+                        and fits(frame, col, unused.positions[first])):
+                    chain = continuation(frame, col, first)
+                    if len(chain) >= params.pass_gain * (end - frame) and len(chain) >= end - frame + params.min_fill_run:
+                        break
+                    chain = []
+            if not chain:
+                continue
+            rows = np.arange(frame, frame + len(chain))
+            given_up[frame:end, col] = True
+            positions[frame:end, col] = np.nan
+            positions[rows, col] = unused.positions[chain]
+            provenance[frame:end, col] = Provenance.MISSING
+            provenance[rows, col] = Provenance.RECOVERED_UNUSED
+            present[rows, col] = True
+            available[chain] = False
+            break
+    return traces.replace(positions=positions, provenance=provenance), _subset(unused, available), given_up

@@ -1,9 +1,9 @@
 """The whole rope chain (dissertation 3.4, Fig. 3.2): track, repair, iterate until the ropes converge.
 
 One pass labels the cloud (3.4.1, or 3.4.5 with an actor), then rounds of
-repair run on the rope traces: swaps (3.4.2), unused data added back into
-gaps (3.4.4), gaps filled (3.4.3), and a check of gaps, noise and stretching
-per rope. "The process iterates until gaps, noise and rope stretching fall
+repair run on the rope traces: swaps (3.4.2), switches at passes to the
+unused data and unused data added back into gaps (3.4.4), gaps filled
+(3.4.3), and a check of gaps, noise and stretching per rope. "The process iterates until gaps, noise and rope stretching fall
 below acceptable standards or the algorithm fails to converge" (3.4): a
 round that changes nothing is a fixed point, so the loop also stops there.
 
@@ -36,7 +36,7 @@ from nrusd.repair.gaps import GapParams, fill_gaps
 from nrusd.repair.stretch import is_stretched
 from nrusd.repair.swaps import METHODS as SWAP_METHODS
 from nrusd.repair.swaps import SwapParams, repair_swaps
-from nrusd.repair.unused import UnusedParams, add_unused
+from nrusd.repair.unused import UnusedParams, add_unused, switch_at_passes
 from nrusd.rope.structure import RopeStructure
 from nrusd.track.actor import RopeSelection, track_rope_and_actor
 from nrusd.track.structure import (
@@ -307,11 +307,16 @@ def reconstruct_ropes(
     is_disputed = np.isin(tracked.unused_source, tracked.disputed)
     unused, _ = unused_frames(tracked.unused, is_disputed)
     disputed, _ = unused_frames(tracked.unused, ~is_disputed)
-    rounds_report, n_swaps, n_recovered = [], 0, 0
+    rounds_report, n_swaps, n_recovered, n_switched = [], 0, 0, 0
     checks, rounds, estimate = [], 0, None
     for rounds in range(1, params.max_rounds + 1):
         before = traces.provenance.copy()
         traces, swap_report = repair_swaps(traces, structure, params.swaps, method=params.swap_method)
+        switched, unused, given_up = switch_at_passes(traces, unused, structure, params.unused)
+        if given_up.any():  # the samples given up are unused data again
+            unused = merge_frames(unused, unused_frames(frames, ~np.isin(np.arange(frames.n_points),
+                                                                          match_source(traces, frames)[given_up]))[0])
+        traces = switched
         n_before = unused.n_points
         traces, remaining = add_unused(traces, unused, structure, params.unused, estimate=estimate)
         unused = remaining if remaining is not None else unused
@@ -321,10 +326,13 @@ def reconstruct_ropes(
         added = n_before - unused.n_points
         n_swaps += swap_report.n_swaps
         n_recovered += added
+        n_switched += int(given_up.any(axis=0).sum())
         rounds_report.append({"round": rounds, "swaps": swap_report.n_swaps, "swap_candidates": swap_report.n_candidates,
-                              "recovered_unused": added, "ropes": checks,
+                              "recovered_unused": added, "switched_at_passes": int(given_up.any(axis=0).sum()),
+                              "ropes": checks,
                               "messages": list(swap_report.messages)})
-        unchanged = swap_report.n_swaps == 0 and added == 0 and np.array_equal(before, kept.provenance)
+        unchanged = (swap_report.n_swaps == 0 and added == 0 and not given_up.any()
+                     and np.array_equal(before, kept.provenance))
         if all(row["converged"] for row in checks) or unchanged or rounds == params.max_rounds:
             break
         estimate = traces.positions
@@ -339,6 +347,7 @@ def reconstruct_ropes(
         "n_actor_markers": 0 if actor is None else int(actor.traces.n_markers),
         "swaps": n_swaps,
         "recovered_unused": n_recovered,
+        "switched_at_passes": n_switched,
         "disputed": int(disputed.n_points),
         "unused_left": int(unused.n_points),
         "converged": converged.tolist(),
