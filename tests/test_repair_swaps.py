@@ -132,3 +132,42 @@ def test_close_pass_search_finds_exactly_the_pairs_closer_than_min_dist():
     expected = np.nonzero((np.nan_to_num(distance, nan=np.inf) < 0.03) & np.triu(np.ones((9, 9), bool), 1))
     assert len(expected[0]) > 300  # the stacked markers are close in every frame both are seen
     assert sorted(zip(frames.tolist(), i.tolist(), j.tolist())) == sorted(zip(*(e.tolist() for e in expected)))
+
+
+def test_a_tip_that_carried_on_with_the_other_ropes_lost_tip_hands_that_run_back():
+    truth, structure, closest = crossing_ropes()
+    positions = truth.positions.copy()
+    positions[50:, 5] = np.nan  # the other rope's tip is lost before the pass ...
+    positions[closest + 1:, 2] = truth.positions[closest + 1:, 5]  # ... and this tip carries on with it
+    tracked = LabeledTraces.from_positions(positions, truth.meta)
+    repaired, report = repair_swaps(tracked, structure)
+    assert report.n_swaps == 1 and report.swaps[0, 1:].tolist() == [2, 5]
+    start = int(report.swaps[0, 0])
+    # where the tips pass within 6 cm either could be either; from the crossing on it is exact
+    assert np.linalg.norm(truth.positions[start, 2] - truth.positions[start, 5]) < 0.06 and start <= closest + 1
+    np.testing.assert_array_equal(repaired.positions[closest + 1:, 5], truth.positions[closest + 1:, 5])
+    assert np.isnan(repaired.positions[start:, 2]).all()  # its own tip's data are not there to take
+    assert (repaired.provenance[closest + 1:, 5] == Provenance.SWAPPED).all()
+    np.testing.assert_array_equal(repaired.positions[:start], tracked.positions[:start])
+
+
+def test_a_run_that_stretches_only_across_a_gap_goes_to_the_lost_trace_it_fits():
+    # two 3-marker ropes hanging 0.4 m apart; from frame 50 rope 0's tip trace holds rope 1's tip, whose
+    # own trace is lost, and rope 0's middle is missing: no segment is there to stretch, the span is
+    t = np.arange(N_FRAMES)
+    positions = np.zeros((N_FRAMES, 6, 3))
+    for rope in range(2):
+        for k in range(3):
+            positions[:, 3 * rope + k] = np.column_stack([0.4 * rope + 0.02 * np.sin(t / 9.0), np.full(N_FRAMES, -0.2 * k),
+                                                          np.zeros(N_FRAMES)])
+    truth = LabeledTraces.from_positions(positions, CaptureMeta(rate=100.0))
+    structure = RopeStructure.from_positions([np.arange(3), np.arange(3, 6)], positions[0])
+    tracked = positions.copy()
+    tracked[40:, 5] = np.nan
+    tracked[50:, 2] = positions[50:, 5]
+    tracked[50:, 1] = np.nan
+    repaired, report = repair_swaps(LabeledTraces.from_positions(tracked, truth.meta), structure)
+    assert report.swaps.tolist() == [[50, 2, 5]]
+    np.testing.assert_array_equal(repaired.positions[50:, 5], positions[50:, 5])
+    assert np.isnan(repaired.positions[50:, [1, 2]]).all()
+    np.testing.assert_array_equal(repaired.positions[:50], tracked[:50])

@@ -22,6 +22,17 @@ Two methods, as in the dissertation:
     number of permutations grows as n!, so a frame needing more than
     ``max_permutations`` is skipped and reported.
 
+Two extensions. Stretch is also tested across gaps: a span of two or three
+segments whose inner markers are missing is stretched beyond (1 + alpha)
+times the rest lengths it covers only if one of its ends is wrong. And a
+rope end whose segment or span starts to stretch while the end of another
+rope is lost may hand its run to that trace (the lost partner), if the run
+fits the lost trace's segment there and leaves fewer segments stretched
+over the ``n_after`` frames from it; the run moves back to where moving it
+would stretch more than leaving it. A rope end that took the end of
+another rope whose trace was lost passes every other test
+(dangling-ropes seeds 26 and 28: 98.70 and 98.73 % -> 100 %).
+
 An accepted exchange applies from the frame after the two markers came
 closest (where the labels crossed) until the first frame where it would
 stretch more segments than the data as they are (the tracker swapped back),
@@ -38,10 +49,11 @@ import numpy as np
 from nrusd.capture.model import LabeledTraces, Provenance
 from nrusd.errors import ParameterError, require
 from nrusd.repair.gaps import find_gaps
-from nrusd.repair.stretch import are_segments_stretched, check_alpha, segments_of_traces
+from nrusd.repair.stretch import are_segments_stretched, check_alpha
 from nrusd.rope.structure import RopeStructure
 
 METHODS = ("case", "brute")
+LOST = -2  # the partner of a stretch-onset event: any rope trace lost at that frame
 
 
 @dataclass(frozen=True)
@@ -168,6 +180,38 @@ def _exchange_stop(positions: np.ndarray, pairs: np.ndarray, rest: np.ndarray, a
     return frame + int(hits[0]) if len(hits) else positions.shape[0]
 
 
+MAX_SPAN = 3  # segments a span test bridges: up to two markers missing between its ends
+
+
+def _segments_and_spans(structure: RopeStructure) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rope segments and spans of 2..MAX_SPAN segments: ((S, 2) columns, (S,) rest lengths, (S,) bool is a span).
+
+    A span is stretched beyond (1 + alpha) times the rest lengths it covers
+    only where a segment on it is, or where the markers between are missing
+    and its two ends cannot both be right (eq. 3.4 across a gap).
+    """
+    pairs, rest, is_span = [], [], []
+    for rope, lengths in zip(structure.ropes, structure.rest_lengths):
+        for width in range(1, MAX_SPAN + 1):
+            for start in range(len(rope) - width):
+                pairs.append((rope[start], rope[start + width]))
+                rest.append(lengths[start:start + width].sum())
+                is_span.append(width > 1)
+    return (np.array(pairs, dtype=np.int64).reshape(-1, 2), np.array(rest, dtype=np.float64),
+            np.array(is_span, dtype=bool))
+
+
+def _exchange_start(positions: np.ndarray, pairs: np.ndarray, rest: np.ndarray, alpha: float, frame: int,
+                    x: int, partner: int) -> int:
+    """First frame of moving ``x``'s run into the lost ``partner`` up to ``frame``: back from ``frame`` while
+    ``x`` has data, ``partner`` has none and the move stretches no more segments than the data as they are."""
+    pair = np.array([x, partner])
+    as_is, moved = _stretch_counts(positions, pairs, rest, alpha, slice(0, frame + 1), pair, pair[::-1])
+    present = ~np.isnan(positions[: frame + 1, pair, 0])
+    blocked = np.nonzero((moved > as_is) | ~present[:, 0] | present[:, 1])[0]
+    return int(blocked[-1]) + 1 if len(blocked) else 0
+
+
 def _crossing_frame(positions: np.ndarray, a: int, b: int, first: int, detected: int) -> int:
     """The frame after ``a`` and ``b`` came closest within ``first..detected``: where their labels most likely crossed."""
     distance = np.linalg.norm(positions[first : detected + 1, a] - positions[first : detected + 1, b], axis=-1)
@@ -193,8 +237,12 @@ class _CaseRepair:
         self.columns = np.concatenate(structure.ropes) if structure.ropes else np.zeros(0, np.int64)
         self.index_of = np.full(traces.n_markers, -1)
         self.index_of[self.columns] = np.arange(len(self.columns))
-        self.incident = segments_of_traces(structure, traces.n_markers)
-        self.pairs, self.rest = structure.segments()
+        self.pairs, self.rest, self.is_span = _segments_and_spans(structure)
+        self.incident = [np.nonzero((self.pairs == c).any(axis=1))[0] for c in range(traces.n_markers)]
+        self.is_end = np.zeros(traces.n_markers, dtype=bool)  # rope ends: one segment, the other side free
+        for rope in structure.ropes:
+            if len(rope) > 1:
+                self.is_end[[rope[0], rope[-1]]] = True
         self.incidence = np.zeros((len(self.pairs), traces.n_markers))  # (S, M) 1 where a segment ends at a trace
         self.incidence[np.arange(len(self.pairs))[:, None], self.pairs] = 1.0
         # Per frame, worked out when an event first looks at it and again after an exchange through it:
@@ -222,6 +270,7 @@ class _CaseRepair:
         later = frames >= first
         events = _episodes(frames[later], i[later], j[later], self.columns)
         events += _resume_events(present, self.columns, self.params.max_gap_len, first)
+        events += self.stretch_onsets(present, first)
         events = sorted(e for e in events if e[0] >= first)
         if events:  # the frames the events will look at, in one go
             starts, stops = np.array([e[:2] for e in events]).T
@@ -230,6 +279,18 @@ class _CaseRepair:
             np.add.at(edges, np.minimum(stops + self.params.n_after, self.positions.shape[0] - 1) + 1, -1)
             self.know_stretch(np.nonzero(np.cumsum(edges[:-1]) > 0)[0])
         return events
+
+    def stretch_onsets(self, present: np.ndarray, first: int) -> list[tuple[int, int, int, int]]:
+        """(frame, frame, x, LOST) where a segment or span of trace x starts to stretch, from ``first`` on, while
+        a rope trace is lost: x may carry on with that trace's marker, which passed it while unseen by its own."""
+        lost = ~present[:, self.columns].all(axis=1)
+        self.know_stretch(np.nonzero(lost)[0][np.nonzero(lost)[0] >= first])
+        touched = self.is_touched[:, self.columns] & lost[:, None]
+        onset = touched.copy()
+        onset[1:] &= ~touched[:-1]
+        frames, index = np.nonzero(onset)
+        keep = frames >= first
+        return [(f, f, int(self.columns[k]), LOST) for f, k in zip(frames[keep].tolist(), index[keep].tolist())]
 
     def exchange(self, frames: slice, x: int, partner: int) -> None:
         """Exchange the data of columns ``x`` and ``partner`` over ``frames``, keeping the derived state."""
@@ -245,6 +306,8 @@ class _CaseRepair:
 
     def try_event(self, event: tuple[int, int, int, int]) -> tuple[int, int, int] | None:
         start, stop, x, y = event
+        if y == LOST:
+            return self.try_lost_partner(start, x)
         partners = np.array([y]) if y >= 0 else self.columns[self.columns != x]
         last = min(stop + self.params.n_after, self.positions.shape[0] - 1)
         alpha = self.params.alpha
@@ -265,6 +328,32 @@ class _CaseRepair:
                     stop = _exchange_stop(self.positions, self.pairs, self.rest, alpha, frame, pair, pair[::-1])
                     self.exchange(slice(first, stop), x, partner)
                     return first, x, partner
+        return None
+
+    def try_lost_partner(self, frame: int, x: int) -> tuple[int, int, int] | None:
+        """Move the run of rope end ``x`` stretched at ``frame`` into a lost rope end it fits, if that corrects
+        the stretch (rules (1) and (2) of 3.4.2 with the lost trace's segment in place of its stretched one)."""
+        alpha = self.params.alpha
+        sample = self.positions[frame]
+        if not self.is_end[x]:
+            return None
+        lost = self.columns[np.isnan(sample[self.columns, 0]) & self.is_end[self.columns]]
+        for partner in lost.tolist():
+            neighbours = [int(n) for s in self.incident[partner] if not self.is_span[s] for n in self.pairs[s] if n != partner]
+            if np.isnan(sample[neighbours, 0]).any():
+                continue  # the lost trace's segment must be there to check the move against
+            related = np.union1d(self.incident[x], self.incident[partner])
+            trial = sample.copy()
+            trial[[x, partner]] = trial[[partner, x]]
+            after = are_segments_stretched(trial, self.pairs, self.rest, alpha)
+            pair = np.array([x, partner])
+            if after[related].any() or not _confirmed(self.positions, self.pairs, self.rest, alpha, frame,
+                                                      self.params.n_after, pair, pair[::-1]):
+                continue
+            first = _exchange_start(self.positions, self.pairs, self.rest, alpha, frame, x, partner)
+            stop = _exchange_stop(self.positions, self.pairs, self.rest, alpha, frame, pair, pair[::-1])
+            self.exchange(slice(first, stop), x, partner)
+            return first, x, partner
         return None
 
     def run(self) -> list[tuple[int, int, int]]:
