@@ -3,9 +3,10 @@
 One pass labels the cloud (3.4.1, or 3.4.5 with an actor), then rounds of
 repair run on the rope traces: swaps (3.4.2), switches at passes to the
 unused data and unused data added back into gaps (3.4.4), gaps filled
-(3.4.3), and a check of gaps, noise and stretching per rope. "The process iterates until gaps, noise and rope stretching fall
-below acceptable standards or the algorithm fails to converge" (3.4): a
-round that changes nothing is a fixed point, so the loop also stops there.
+(3.4.3), and a check of gaps, noise and stretching per rope. "The process
+iterates until gaps, noise and rope stretching fall below acceptable
+standards or the algorithm fails to converge" (3.4): a round that changes
+nothing is a fixed point, so the loop also stops there.
 
 Order within a round: 3.4.4 fills gap locations (``m_x^i = ⊥``), so unused
 data is added before the gaps are filled; each new round starts from the
@@ -326,10 +327,10 @@ def reconstruct_ropes(
         added = n_before - unused.n_points
         n_swaps += swap_report.n_swaps
         n_recovered += added
-        n_switched += int(given_up.any(axis=0).sum())
+        switched_traces = int(given_up.any(axis=0).sum())
+        n_switched += switched_traces
         rounds_report.append({"round": rounds, "swaps": swap_report.n_swaps, "swap_candidates": swap_report.n_candidates,
-                              "recovered_unused": added, "switched_at_passes": int(given_up.any(axis=0).sum()),
-                              "ropes": checks,
+                              "recovered_unused": added, "switched_at_passes": switched_traces, "ropes": checks,
                               "messages": list(swap_report.messages)})
         unchanged = (swap_report.n_swaps == 0 and added == 0 and not given_up.any()
                      and np.array_equal(before, kept.provenance))
