@@ -407,15 +407,19 @@ def test_jump_rope_structure_is_the_true_rope_order():
     from nrusd.capture.rigs import make_scene
 
     scene = make_scene("jump-rope", seed=1, duration=2.0)
-    rope = np.nonzero(scene.rope_of_trace >= 0)[0]
-    rest = scene.truth.positions[0][rope]
-    selection = RopeSelection(region=tuple(rest.min(0) - 0.05) + tuple(rest.max(0) + 0.05))
     separated = track_rope_and_actor(scene.frames, TrackParams(stationary_seconds=scene.stationary_frames / scene.rate),
-                                     selection)
+                                     rig_rope_selection(scene))
     marker_of = score_labeling(separated.rope.source, scene.frames.labels).marker_of_trace
     found = marker_of[separated.structure.ropes[0]]
     truth = scene.structure.ropes[0]
     assert list(found) in (list(truth), list(truth[::-1]))
+
+
+def rig_rope_selection(scene) -> RopeSelection:
+    """The box around a rig scene's rope markers at rest, 5 cm wider on every side, as a TD would draw it."""
+    rope = np.nonzero(scene.rope_of_trace >= 0)[0]
+    rest = scene.truth.positions[0][rope]
+    return RopeSelection(region=tuple(rest.min(0) - 0.05) + tuple(rest.max(0) + 0.05))
 
 
 def separated_jump_rope(seed: int):
@@ -423,32 +427,58 @@ def separated_jump_rope(seed: int):
     from nrusd.capture.rigs import make_scene
 
     scene = make_scene("jump-rope", seed=seed, duration=10.0)
-    rope = np.nonzero(scene.rope_of_trace >= 0)[0]
-    rest = scene.truth.positions[0][rope]
-    selection = RopeSelection(region=tuple(rest.min(0) - 0.05) + tuple(rest.max(0) + 0.05))
     separated = track_rope_and_actor(scene.frames, TrackParams(stationary_seconds=scene.stationary_frames / scene.rate),
-                                     selection)
+                                     rig_rope_selection(scene))
     return tuple(score_labeling(part.source, scene.frames.labels).accuracy for part in (separated.rope, separated.actor))
 
 
-def test_the_jump_rope_chain_leaves_no_segment_stretched_where_the_truth_is_not():
+def chain_on_rig(name: str, seed: int):
+    """(scene, RopeReconstruction): a 10 s rig scene with an actor through the default chain (midpoint filler)."""
     from nrusd.capture.rigs import make_scene
-    from nrusd.eval.traces import evaluate_traces
     from nrusd.repair.gaps import GapParams
     from nrusd.track.pipeline import RopeParams, reconstruct_ropes
 
-    # seed 2: the U's bottom chord (0.12 m) as rest length refused its markers as the rope opened, and
-    # the fill between two found neighbours then stretched the next segment for 32 frames
-    scene = make_scene("jump-rope", seed=2, duration=10.0)
-    rope = np.nonzero(scene.rope_of_trace >= 0)[0]
-    rest = scene.truth.positions[0][rope]
-    selection = RopeSelection(region=tuple(rest.min(0) - 0.05) + tuple(rest.max(0) + 0.05))
+    scene = make_scene(name, seed=seed, duration=10.0)
     params = RopeParams(track=TrackParams(stationary_seconds=scene.stationary_frames / scene.rate),
                         gaps=GapParams(method="midpoint"))
-    result = reconstruct_ropes(scene.frames, params, rope_selection=selection)
+    return scene, reconstruct_ropes(scene.frames, params, rope_selection=rig_rope_selection(scene))
+
+
+def test_the_jump_rope_chain_leaves_no_segment_stretched_where_the_truth_is_not():
+    from nrusd.eval.traces import evaluate_traces
+
+    # seed 2: the U's bottom chord (0.12 m) as rest length refused its markers as the rope opened, and
+    # the fill between two found neighbours then stretched the next segment for 32 frames
+    scene, result = chain_on_rig("jump-rope", 2)
     scores = evaluate_traces(result.traces, scene.truth, result.structure)
     assert scores["stretch"]["stretched_where_truth_is_not"] == 0
     assert result.report["labeling"]["accuracy"] >= 0.99
+
+
+def test_a_lost_trace_dropped_for_want_of_anchors_anchors_no_one():
+    from nrusd.track.frame_loop import _drop_unanchored
+
+    # a rope 0-1-2: trace 0 not found this frame, traces 1 and 2 lost for long and matched; with both
+    # sides needed (actor scenes) 1 lacks its second anchor, and without 1, 2 has none
+    pairs = np.array([[0, 1], [1, 2]])
+    point_of = np.array([-1, 0, 1])
+    is_lost = np.array([False, True, True])
+    anchors_needed = np.array([1, 2, 1])
+    no_links, no_limits = np.zeros((0, 2), np.int64), np.zeros((0, 2))
+    _drop_unanchored(point_of, is_lost, pairs, anchors_needed, np.zeros((2, 3)), no_links, no_limits)
+    assert point_of.tolist() == [-1, -1, -1]
+    # found together next to a found neighbour, they anchor each other
+    point_of = np.array([2, 0, 1])
+    _drop_unanchored(point_of, is_lost, pairs, anchors_needed, np.zeros((3, 3)), no_links, no_limits)
+    assert point_of.tolist() == [2, 0, 1]
+
+
+def test_the_ribbon_end_is_not_found_again_on_its_lost_neighbours_marker():
+    # seed 1: the wand whips the ribbon's last three markers out of reach one after the other; the end
+    # trace was found again on the marker beside it, anchored by that marker's trace, which was itself
+    # dropped in the same frame (94.98 % before)
+    _, result = chain_on_rig("ribbon", 1)
+    assert result.report["labeling"]["accuracy"] >= 0.999
 
 
 def test_lost_jump_rope_traces_are_found_again_only_between_found_neighbours():

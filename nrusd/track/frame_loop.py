@@ -358,26 +358,32 @@ def _drop_unanchored(point_of, is_lost, pairs, anchors_needed, locations, body_l
     along (DLO1/61 seed 2 98.95 %, 100 % with the anchor; dangling-ropes
     seeds 1-12 unchanged, seed 14 98.7 -> 97.2 %). Actor traces found again
     next to one found body link fell to 97.8 % accuracy on jump rope seed 11;
-    with both links 99.57 % or better on seeds 1-12.
+    with both links 99.57 % or better on seeds 1-12. Two lost neighbours found
+    in the same frame anchor each other, but one dropped for want of its
+    other anchor no longer anchors the first (the ribbon's end, seed 1).
     """
-    anchors = np.zeros(len(point_of), dtype=np.int64)
-    for e in range(len(pairs)):
-        a, b = pairs[e, 0], pairs[e, 1]
-        if point_of[b] >= 0:
-            anchors[a] += 1
-        if point_of[a] >= 0:
-            anchors[b] += 1
-    for e in range(len(body_links)):
-        a, b = body_links[e, 0], body_links[e, 1]
-        if point_of[a] < 0 or point_of[b] < 0:
-            continue
-        squared = _squared_distance(locations[point_of[a]], locations[point_of[b]])
-        if body_limits[e, 0] <= squared <= body_limits[e, 1]:
-            anchors[a] += 1
-            anchors[b] += 1
-    for t in range(len(point_of)):
-        if is_lost[t] and point_of[t] >= 0 and anchors[t] < max(anchors_needed[t], 1):
-            point_of[t] = -1
+    dropped = True
+    while dropped:  # a lost trace dropped here anchors no one: until none is dropped
+        dropped = False
+        anchors = np.zeros(len(point_of), dtype=np.int64)
+        for e in range(len(pairs)):
+            a, b = pairs[e, 0], pairs[e, 1]
+            if point_of[b] >= 0:
+                anchors[a] += 1
+            if point_of[a] >= 0:
+                anchors[b] += 1
+        for e in range(len(body_links)):
+            a, b = body_links[e, 0], body_links[e, 1]
+            if point_of[a] < 0 or point_of[b] < 0:
+                continue
+            squared = _squared_distance(locations[point_of[a]], locations[point_of[b]])
+            if body_limits[e, 0] <= squared <= body_limits[e, 1]:
+                anchors[a] += 1
+                anchors[b] += 1
+        for t in range(len(point_of)):
+            if is_lost[t] and point_of[t] >= 0 and anchors[t] < max(anchors_needed[t], 1):
+                point_of[t] = -1
+                dropped = True
 
 
 @njit(cache=True)
