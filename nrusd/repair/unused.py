@@ -127,6 +127,16 @@ def _is_predicted(positions: np.ndarray, frames: np.ndarray, columns: np.ndarray
     return ~has_before | (error <= max_error)
 
 
+def _fits(positions: np.ndarray, incident: list[np.ndarray], pairs: np.ndarray, limit: np.ndarray,
+          frame: int, column: int, point: np.ndarray) -> bool:
+    """Whether ``point`` as ``column``'s sample in ``frame`` leaves its segments to present neighbours within ``limit``."""
+    for s in incident[column]:
+        other = pairs[s, 1] if pairs[s, 0] == column else pairs[s, 0]
+        if not np.isnan(positions[frame, other, 0]) and np.linalg.norm(point - positions[frame, other]) > limit[s]:
+            return False  # eq. 3.4 (corrected): would stretch a segment
+    return True
+
+
 def _along_fill(positions: np.ndarray, estimate: np.ndarray, locations: np.ndarray, location_frames: np.ndarray,
                 pairs: np.ndarray, limit: np.ndarray, params: UnusedParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(frames, columns, indices into ``locations``): unused locations that carry rope traces through their gaps.
@@ -227,11 +237,7 @@ def add_unused(
     limit = (1.0 + params.alpha) * rest
 
     def fits(frame: int, column: int, point: np.ndarray) -> bool:
-        for s in incident[column]:
-            other = pairs[s, 1] if pairs[s, 0] == column else pairs[s, 0]
-            if not np.isnan(positions[frame, other, 0]) and np.linalg.norm(point - positions[frame, other]) > limit[s]:
-                return False  # eq. 3.4 (corrected): would stretch a segment
-        return True
+        return _fits(positions, incident, pairs, limit, frame, column, point)
 
     # Only the first round looks at every gap end. An end that is not filled in a round never is later:
     # its candidates only lose locations to other ends, its prediction only gains a sample to go by,
@@ -328,11 +334,7 @@ def switch_at_passes(
     available = np.ones(unused.n_points, dtype=bool)
 
     def fits(frame: int, col: int, point: np.ndarray) -> bool:
-        for s in incident[col]:
-            other = pairs[s, 1] if pairs[s, 0] == col else pairs[s, 0]
-            if present[frame, other] and np.linalg.norm(point - positions[frame, other]) > limit[s]:
-                return False
-        return True
+        return _fits(positions, incident, pairs, limit, frame, col, point)
 
     def continuation(frame: int, col: int, first: int) -> list[int]:
         """Unused locations that carry ``col`` on from ``frame``, starting with ``first``."""
