@@ -112,6 +112,26 @@ def test_an_unobserved_marker_does_not_take_its_missing_neighbours_location(rope
     np.testing.assert_array_equal(filled.positions[60:80, 4], truth.positions[60:80, 4])
 
 
+def test_a_gap_end_takes_the_location_its_velocity_predicts_not_merely_the_nearest(ropes):
+    # dangling-ropes seed 23: nearest to the neighbouring sample (eq. 3.9 alone), a gap end took another
+    # rope's marker passing 1.2 cm from its own; its velocity (eq. 3.1, s = 2) tells the two apart
+    truth, structure = ropes
+    positions = truth.positions.copy()
+    positions[125:135, 4] = np.nan
+    traces = LabeledTraces.from_positions(positions, truth.meta)
+    decoy = truth.positions[124, 4] + [0.0, 0.0, 0.003]  # 3 mm from the last sample; the marker moves 9 mm
+    own = truth.positions[125:135, 4]
+    assert np.linalg.norm(decoy - truth.positions[124, 4]) < np.linalg.norm(own[0] - truth.positions[124, 4])
+    points = {f: [truth.positions[f, 4]] for f in range(125, 135)}
+    points[125].append(decoy)
+    unused = cloud(truth.n_frames, points, truth.meta)
+    ungated, _ = add_unused(traces, unused, structure, UnusedParams(max_prediction_error=np.inf))
+    np.testing.assert_array_equal(ungated.positions[125, 4], decoy)  # eq. 3.9 alone: the nearer one
+    filled, remaining = add_unused(traces, unused, structure)
+    np.testing.assert_array_equal(filled.positions[125:135, 4], own)
+    assert remaining.n_points == 1 and np.array_equal(remaining.positions[0], decoy)
+
+
 def test_long_gaps_of_rope_neighbours_are_refilled_from_both_ends(ropes):
     truth, structure = ropes
     positions = truth.positions.copy()

@@ -16,6 +16,10 @@ is unobserved take its rope neighbour's location when the two are closer than
 and then follow the neighbour for the rest of the gap -- 94 of 301 additions
 on the real rope DLO1/62, where the anchor's two markers are 2.2 cm apart
 (with the gate: 0 wrong of 784 over the 8 recordings, 2 seeds each, 'nrusd repair' on tracked traces).
+Where the velocity is known, an end also takes only the location it predicts
+best: nearest to the neighbouring sample alone, a gap end took the other
+rope's marker crossing 1.2 cm from its own for 23 frames (dangling-ropes seed
+23, 99.862 -> 99.975 %; seeds 1-40 otherwise unchanged or better).
 
 A second extension starts inside gaps: given the previous round's fill
 (3.4.3), an unused location that sits on the fill of a marker between two
@@ -108,23 +112,21 @@ def _points_in_frames(offsets: np.ndarray, frames: np.ndarray) -> tuple[np.ndarr
     return slots, offsets[frames][slots] + ranks
 
 
-def _is_predicted(positions: np.ndarray, frames: np.ndarray, columns: np.ndarray, references: np.ndarray,
-                  candidates: np.ndarray, max_error: float) -> np.ndarray:
-    """(N,) bool: ``candidates (N, 3)`` within ``max_error`` m of the trace's constant-velocity prediction.
+def _prediction_error(positions: np.ndarray, frames: np.ndarray, columns: np.ndarray, references: np.ndarray,
+                      candidates: np.ndarray) -> np.ndarray:
+    """(N,) metres from ``candidates (N, 3)`` to the trace's constant-velocity prediction; NaN without one.
 
     The prediction for gap frame ``f`` from reference ``r`` (``f - 1`` or
     ``f + 1``) is ``2 m_r - m_(2r - f)``, eq. 3.1 with s = 2 run forwards or
     backwards in time; where the trace has no sample at ``2r - f`` there is no
-    velocity to go by and the candidate passes.
+    velocity to go by.
     """
     n_frames = len(positions)
-    before = 2 * references - frames
-    has_before = (before >= 0) & (before < n_frames)
-    before = np.clip(before, 0, n_frames - 1)
-    has_before &= ~np.isnan(positions[before, columns, 0])
+    before = np.clip(2 * references - frames, 0, n_frames - 1)
     predicted = 2.0 * positions[references, columns] - positions[before, columns]  # eq. 3.1, s = 2
     error = np.linalg.norm(candidates - predicted, axis=-1)
-    return ~has_before | (error <= max_error)
+    error[np.abs(2 * references - frames - before) > 0] = np.nan
+    return error
 
 
 def _fits(positions: np.ndarray, incident: list[np.ndarray], pairs: np.ndarray, limit: np.ndarray,
@@ -258,9 +260,15 @@ def add_unused(
         slot, point = slot[keep], point[keep]
         distance = np.linalg.norm(unused.positions[point] - positions[references[slot], columns[slot]], axis=-1)
         near = distance <= params.max_distance
-        near &= _is_predicted(positions, frames[slot], columns[slot], references[slot], unused.positions[point],
-                              params.max_prediction_error)
-        slot, point, distance = slot[near], point[near], distance[near]
+        error = _prediction_error(positions, frames[slot], columns[slot], references[slot], unused.positions[point])
+        near &= ~(error > params.max_prediction_error)  # no velocity to go by: the candidate passes
+        slot, point, distance, error = slot[near], point[near], distance[near], error[near]
+        # an end with a velocity to go by takes no candidate but the one it predicts best (with the gate on)
+        known = ~np.isnan(error) & np.isfinite(params.max_prediction_error)
+        best = np.full(len(frames), np.inf)
+        np.minimum.at(best, slot[known], error[known])
+        keep = ~known | (error <= best[slot])
+        slot, point, distance = slot[keep], point[keep], distance[keep]
         added_frames, added_columns = [], []
         for index in np.argsort(distance, kind="stable").tolist():  # eq. 3.9: nearest pairs first, each used once
             frame, column, p = int(frames[slot[index]]), int(columns[slot[index]]), int(point[index])
