@@ -9,7 +9,12 @@ from test_repair_stretch import make_swinging_ropes
 
 from nrusd.capture.model import CaptureMeta, LabeledTraces, Provenance, UnlabeledFrames
 from nrusd.errors import CaptureContentError, ParameterError
-from nrusd.repair.unused import UnusedParams, add_unused, switch_at_passes
+from nrusd.repair.unused import (
+    UnusedParams,
+    add_unused,
+    switch_at_jumps,
+    switch_at_passes,
+)
 from nrusd.rope.structure import RopeStructure
 
 
@@ -83,7 +88,8 @@ def test_unused_frames_must_match_the_traces(ropes):
 
 @pytest.mark.parametrize("changes", [{"alpha": 2.0}, {"max_distance": 0.0}, {"max_prediction_error": 0.0},
                                      {"max_rounds": 0}, {"max_fill_error": -0.01}, {"max_fill_error": np.nan},
-                                     {"min_fill_run": 0}, {"min_pass_distance": -1.0}, {"pass_gain": 0.5}])
+                                     {"min_fill_run": 0}, {"min_pass_distance": -1.0}, {"pass_gain": 0.5},
+                                     {"min_jump": 0.0}, {"whip_radius": np.inf}])
 def test_bad_unused_parameters_name_the_parameter(changes):
     with pytest.raises(ParameterError, match=next(iter(changes))):
         UnusedParams(**changes)
@@ -235,3 +241,78 @@ def test_no_switch_where_the_run_just_ends_or_the_other_way_is_no_longer():
     traces, unused, structure, _ = _passing_marker_scene(marker_seen_after_the_run=True)
     _, _, given_up = switch_at_passes(traces, unused, structure, UnusedParams(pass_gain=4.5))
     assert not given_up.any()
+
+
+def _jumping_end_scene(other_seen_before: int):
+    """A rope end whose trace jumps at frame 41 to another marker by the rope's middle (a fold), for 40 frames.
+
+    The end's own locations from frame 41 on are unused, and so are the
+    other marker's from ``other_seen_before`` frames before the jump.
+    Returns (traces, unused, structure, the end's true path (F, 3)).
+    """
+    n_frames, t = 100, np.arange(100)
+    meta = CaptureMeta(rate=100.0, source_format="synthetic")
+    true_end = np.column_stack([0.001 * t, np.full(n_frames, 1.6), np.zeros(n_frames)])
+    other = np.column_stack([0.15 - 0.0005 * t, np.full(n_frames, 1.8), np.zeros(n_frames)])  # 0.15 m from the middle
+    positions = np.zeros((n_frames, 3, 3))
+    positions[:, 0, 1], positions[:, 1, 1] = 2.0, 1.8
+    positions[:, 2] = true_end
+    positions[41:81, 2] = other[41:81]
+    positions[81:, 2] = np.nan
+    structure = RopeStructure((np.arange(3),), (np.array([0.2, 0.2]),))
+    points = {f: ([true_end[f]] if f >= 41 else []) + ([other[f]] if 41 - other_seen_before <= f < 41 else [])
+              for f in range(n_frames)}
+    return LabeledTraces.from_positions(positions, meta), cloud(n_frames, points, meta), structure, true_end
+
+
+def test_a_trace_that_jumps_to_another_marker_keeps_the_side_its_unused_data_carries_on():
+    traces, unused, structure, true_end = _jumping_end_scene(other_seen_before=0)
+    switched, left, given_up = switch_at_jumps(traces, unused, structure)
+    np.testing.assert_array_equal(switched.positions[:, 2], true_end)
+    assert (switched.provenance[41:, 2] == Provenance.RECOVERED_UNUSED).all()
+    assert given_up[41:81, 2].all() and given_up.sum() == 40  # the other marker's run is unused data again
+    assert left.n_points == 0
+    np.testing.assert_array_equal(switched.positions[:, :2], traces.positions[:, :2])
+
+
+def test_a_jump_is_left_where_both_sides_carry_on_about_as_far_or_neither_does():
+    # the other marker seen for the 41 frames before the jump, the end for 40 after it: either may be right
+    traces, unused, structure, _ = _jumping_end_scene(other_seen_before=41)
+    keep = unused.frame_of_point() < 81
+    unused = cloud(traces.n_frames, {f: [p] for f, p in zip(unused.frame_of_point()[keep], unused.positions[keep])},
+                   traces.meta)
+    _, left, given_up = switch_at_jumps(traces, unused, structure)
+    assert not given_up.any() and left.n_points == unused.n_points == 81
+    # the end seen on to the last frame (59 frames): its side wins
+    _, _, given_up = switch_at_jumps(*_jumping_end_scene(other_seen_before=41)[:3])
+    assert given_up[41:81, 2].all() and given_up.sum() == 40
+    # nothing unused: no side carries on
+    switched, _, given_up = switch_at_jumps(traces, cloud(traces.n_frames, {0: [[5.0, 5.0, 5.0]]}, traces.meta), structure)
+    assert not given_up.any()
+    np.testing.assert_array_equal(switched.positions, traces.positions)
+
+
+def test_a_jump_gives_up_only_the_run_up_to_the_next_jump():
+    # the trace holds the end up to frame 40, the other marker 41-80, the end again from 81: the middle run
+    # is the wrong one and alone is given up, whichever jump finds it
+    traces, _, structure, true_end = _jumping_end_scene(other_seen_before=0)
+    positions = traces.positions.copy()
+    positions[81:, 2] = true_end[81:]
+    traces = LabeledTraces.from_positions(positions, traces.meta)
+    points = {f: [true_end[f]] for f in range(41, 81)}
+    switched, left, given_up = switch_at_jumps(traces, cloud(traces.n_frames, points, traces.meta), structure)
+    np.testing.assert_array_equal(switched.positions[:, 2], true_end)
+    assert given_up[41:81, 2].all() and given_up.sum() == 40 and left.n_points == 0
+
+
+def test_a_continuation_goes_on_through_a_whip_where_only_one_location_is_near():
+    # the end's path steps 2.5 cm back at frame 45: its constant-velocity prediction misses by more
+    # than max_prediction_error twice, but its own location is the only one within whip_radius
+    traces, unused, structure, true_end = _jumping_end_scene(other_seen_before=0)
+    stepped = true_end + np.where(np.arange(len(true_end))[:, None] >= 45, [-0.025, 0.0, 0.0], 0.0)
+    points = {f: [stepped[f]] for f in range(41, traces.n_frames)}
+    unused = cloud(traces.n_frames, points, traces.meta)
+    switched, _, given_up = switch_at_jumps(traces, unused, structure)
+    np.testing.assert_array_equal(switched.positions[41:, 2], stepped[41:])
+    _, _, given_up = switch_at_jumps(traces, unused, structure, UnusedParams(whip_radius=0.0))
+    assert not given_up.any()  # the way on stops at the step, 4 frames: not enough to show which side is right

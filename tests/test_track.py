@@ -481,6 +481,15 @@ def test_the_ribbon_end_is_not_found_again_on_its_lost_neighbours_marker():
     assert result.report["labeling"]["accuracy"] >= 0.999
 
 
+def test_a_ribbon_end_found_again_on_the_marker_two_along_hands_that_run_back_at_the_jump():
+    # seed 11: the whip loses the end and the two markers before it; the end was found again on the marker
+    # two along (both sit a segment from the marker between) and its gap grown back to its last sample:
+    # a 29 cm jump, while its own marker went on in the unused data (96.00 % before)
+    _, result = chain_on_rig("ribbon", 11)
+    assert result.report["labeling"]["accuracy"] >= 0.999
+    assert result.report["switched_at_jumps"] >= 1
+
+
 def test_lost_jump_rope_traces_are_found_again_only_between_found_neighbours():
     # seed 6: a rope trace lost at 10 m/s was found again on the marker two places along the U-shaped
     # rope (its chord passes the stretch gate) with one neighbour found: 91.8 % before both were required

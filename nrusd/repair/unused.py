@@ -32,7 +32,9 @@ from them, recall up 0.5 points on average and up to 2).
 A third (:func:`switch_at_passes`) undoes a tracker's wrong turn where two
 markers passed close: a trace whose run ends where its marker is still in
 view but would stretch the rope goes back to the pass and takes the unused
-way on from there, if that lasts much longer.
+way on from there, if that lasts much longer. A fourth
+(:func:`switch_at_jumps`) splits a trace where its samples jump from one
+marker to another and keeps the side the unused data carries on.
 """
 from __future__ import annotations
 
@@ -58,6 +60,8 @@ class UnusedParams:
     max_fill_error: float = field(default=0.02, metadata={"help": "metres: inside a gap, farthest an unused location may be from the previous round's fill to be found again there; 0 turns it off"})  # the midpoint fill's mean error on long rope gaps is about 2 cm (tools/bench_gapfill.py)
     min_pass_distance: float = field(default=0.03, metadata={"help": "metres: an unused location this close to a rope trace's sample is a pass (minDist of 3.4.2) where the trace may switch to it"})  # 3.4.2 minDist
     pass_gain: float = field(default=2.0, metadata={"help": "a trace switches at a pass to a continuation through the unused data this many times as long as its own run"})  # a wrong run ends soon; the true marker goes on
+    min_jump: float = field(default=0.04, metadata={"help": "metres: a rope trace's sample this far from its constant-velocity prediction is a jump to another marker's run"})  # TrackParams.search_radius: the tracker matches within it of the prediction
+    whip_radius: float = field(default=0.08, metadata={"help": "metres: a continuation through the unused data goes on to the only location this near its prediction where none is within max_prediction_error"})  # a whipped ribbon's end accelerates up to 60 mm/frame^2 (ribbon rig)
     min_fill_run: int = field(default=5, metadata={"help": "frames: fewest consecutive gap frames such locations must cover, linked frame to frame within max_distance"})  # 3.4.3: gaps under 5 frames are small
 
     def __post_init__(self) -> None:
@@ -74,6 +78,10 @@ class UnusedParams:
                 f"min_pass_distance must be a distance in metres >= 0, got {self.min_pass_distance!r}")
         require(np.isfinite(self.pass_gain) and self.pass_gain >= 1, ParameterError,
                 f"pass_gain must be >= 1, got {self.pass_gain!r}")
+        require(np.isfinite(self.min_jump) and self.min_jump > 0, ParameterError,
+                f"min_jump must be a positive distance in metres, got {self.min_jump!r}")
+        require(np.isfinite(self.whip_radius) and self.whip_radius >= 0, ParameterError,
+                f"whip_radius must be a distance in metres >= 0, got {self.whip_radius!r}")
         require(isinstance(self.min_fill_run, int) and self.min_fill_run >= 1, ParameterError,
                 f"min_fill_run must be a whole number of frames >= 1, got {self.min_fill_run!r}")
 
@@ -298,6 +306,89 @@ def _subset(unused: UnlabeledFrames, keep: np.ndarray) -> UnlabeledFrames:
     )
 
 
+class _Switcher:
+    """Rope traces and the unused data they may switch to, with their eq. 3.4 and eq. 3.1 checks (3.4.2 with 3.4.4)."""
+
+    def __init__(self, traces: LabeledTraces, unused: UnlabeledFrames, structure: RopeStructure, params: UnusedParams):
+        pairs, rest = structure.segments()
+        self.traces, self.unused, self.params = traces, unused, params
+        self.positions = traces.positions.copy()
+        self.provenance = traces.provenance.copy()
+        self.present = self.provenance != Provenance.MISSING
+        self.given_up = np.zeros(traces.provenance.shape, dtype=bool)
+        self.available = np.ones(unused.n_points, dtype=bool)
+        self.on_rope = structure.rope_of_trace(traces.n_markers) >= 0
+        self._pairs, self._limit = pairs, (1.0 + params.alpha) * rest
+        self._incident = segments_of_traces(structure, traces.n_markers)
+
+    def fits(self, frame: int, col: int, point: np.ndarray) -> bool:
+        return _fits(self.positions, self._incident, self._pairs, self._limit, frame, col, point)
+
+    def _locations(self, frame: int) -> range:
+        return range(self.unused.frame_offsets[frame], self.unused.frame_offsets[frame + 1])
+
+    def continuation(self, frame: int, col: int, first: int, step: int = 1, reach: float | None = None) -> list[int]:
+        """Unused locations that carry ``col`` on from ``frame``, starting with ``first`` (``step = -1``: back in time).
+
+        Frame after frame, the location nearest the constant-velocity
+        prediction (eq. 3.1, s = 2) within ``max_prediction_error`` and
+        ``reach`` (default ``max_distance``, eq. 3.9) of the last one, or else
+        the only location within ``whip_radius`` of the prediction, that
+        puts no segment over the limit (eq. 3.4).
+        """
+        params, locations = self.params, self.unused.positions
+        reach = params.max_distance if reach is None else reach
+        chain, previous, before = [first], self.positions[frame - step, col], self.positions[frame - 2 * step, col]
+        point = locations[first]
+        for g in range(frame + step, self.traces.n_frames if step > 0 else -1, step):
+            before, previous = previous, point
+            predicted = 2.0 * previous - before  # eq. 3.1, s = 2
+            best, best_error = -1, params.max_prediction_error
+            for p in self._locations(g):
+                error = np.linalg.norm(locations[p] - predicted)
+                if (self.available[p] and error <= best_error and np.linalg.norm(locations[p] - previous) <= reach
+                        and self.fits(g, col, locations[p])):
+                    best, best_error = p, error
+            if best < 0:  # a whip: the velocity changes faster than the gate, but only one location is near
+                near = [p for p in self._locations(g) if np.linalg.norm(locations[p] - predicted) <= params.whip_radius]
+                if len(near) == 1 and self.available[near[0]] and self.fits(g, col, locations[near[0]]):
+                    best = near[0]
+            if best < 0:
+                break
+            chain.append(best)
+            point = locations[best]
+        return chain
+
+    def switch(self, col: int, give_up: np.ndarray, rows: np.ndarray, chain: list[int]) -> None:
+        """``col`` gives up its samples in frames ``give_up`` and takes the unused locations ``chain`` in frames ``rows``.
+
+        The chain stops short of a sample of ``col`` that it does not give up.
+        """
+        free = ~self.present[rows, col] | np.isin(rows, give_up)
+        if not free.all():
+            rows, chain = rows[:np.argmin(free)], chain[:np.argmin(free)]
+        self.given_up[give_up, col] = True
+        self.positions[give_up, col] = np.nan
+        self.provenance[give_up, col] = Provenance.MISSING
+        self.present[give_up, col] = False
+        self.positions[rows, col] = self.unused.positions[chain]
+        self.provenance[rows, col] = Provenance.RECOVERED_UNUSED
+        self.present[rows, col] = True
+        self.available[chain] = False
+
+    def result(self) -> tuple[LabeledTraces, UnlabeledFrames, np.ndarray]:
+        return (self.traces.replace(positions=self.positions, provenance=self.provenance),
+                _subset(self.unused, self.available), self.given_up)
+
+
+def _switcher(traces: LabeledTraces, unused: UnlabeledFrames | None, structure: RopeStructure,
+              params: UnusedParams) -> _Switcher | None:
+    """A :class:`_Switcher`, or None where there is nothing to switch to or no rope segment to check."""
+    if unused is None or unused.n_points == 0 or not len(structure.segments()[0]):
+        return None
+    return _Switcher(traces, unused, structure, params)
+
+
 def switch_at_passes(
     traces: LabeledTraces,
     unused: UnlabeledFrames | None,
@@ -313,11 +404,10 @@ def switch_at_passes(
     eq. 3.4 refuses it) and the trace is lost, while its marker goes on in
     the unused data. At every frame ``f`` where an unused location lies
     within ``min_pass_distance`` of a rope trace's sample, the trace's
-    continuation through the unused data from that location (eq. 3.9 frame
-    after frame, within ``max_distance``, the constant-velocity prediction
-    within ``max_prediction_error``, no segment over the limit) is compared
-    with its run from ``f``: the trace switches to it if it lasts at least
-    ``pass_gain`` times as long and ``min_fill_run`` frames longer.
+    continuation through the unused data from that location
+    (:meth:`_Switcher.continuation`) is compared with its run from ``f``:
+    the trace switches to it if it lasts at least ``pass_gain`` times as
+    long and ``min_fill_run`` frames longer.
 
     Returns
     -------
@@ -325,57 +415,27 @@ def switch_at_passes(
         The traces (new samples ``RECOVERED_UNUSED``), the locations still
         unused, and the samples the traces gave up (unused data again).
     """
-    given_up = np.zeros(traces.provenance.shape, dtype=bool)
-    pairs, rest = structure.segments()
-    if unused is None or unused.n_points == 0 or not len(pairs):
-        return traces, unused, given_up
-    positions = traces.positions.copy()
-    provenance = traces.provenance.copy()
-    present = provenance != Provenance.MISSING
-    limit = (1.0 + params.alpha) * rest
-    incident = segments_of_traces(structure, traces.n_markers)
-    on_rope = structure.rope_of_trace(traces.n_markers) >= 0
+    switcher = _switcher(traces, unused, structure, params)
+    if switcher is None:
+        return traces, unused, np.zeros(traces.provenance.shape, dtype=bool)
+    positions, present, available = switcher.positions, switcher.present, switcher.available
     n_frames = traces.n_frames
-    unused_frame = unused.frame_of_point()
     separation = 10.0 * params.max_distance + 1e3
-    tree = cKDTree(np.column_stack([unused.positions, unused_frame * separation]))
-    available = np.ones(unused.n_points, dtype=bool)
-
-    def fits(frame: int, col: int, point: np.ndarray) -> bool:
-        return _fits(positions, incident, pairs, limit, frame, col, point)
-
-    def continuation(frame: int, col: int, first: int) -> list[int]:
-        """Unused locations that carry ``col`` on from ``frame``, starting with ``first``."""
-        chain, previous, before = [first], positions[frame - 1, col], positions[frame - 2, col]
-        point = unused.positions[first]
-        for g in range(frame + 1, n_frames):
-            before, previous = previous, point
-            predicted = 2.0 * previous - before  # eq. 3.1, s = 2
-            lo, hi = unused.frame_offsets[g], unused.frame_offsets[g + 1]
-            best, best_error = -1, params.max_prediction_error
-            for p in range(lo, hi):
-                error = np.linalg.norm(unused.positions[p] - predicted)
-                if (available[p] and error <= best_error and np.linalg.norm(unused.positions[p] - previous) <= params.max_distance
-                        and fits(g, col, unused.positions[p])):
-                    best, best_error = p, error
-            if best < 0:
-                break
-            chain.append(best)
-            point = unused.positions[best]
-        return chain
+    tree = cKDTree(np.column_stack([unused.positions, unused.frame_of_point() * separation]))
 
     def refuted(end: int, col: int) -> bool:
         """The marker of ``col``'s run that stops at ``end`` is still there, and would stretch the rope."""
         if end >= n_frames or end < 2:
             return False
         predicted = 2.0 * positions[end - 1, col] - positions[end - 2, col]
-        lo, hi = unused.frame_offsets[end], unused.frame_offsets[end + 1]
-        there = [p for p in range(lo, hi) if np.linalg.norm(unused.positions[p] - predicted) <= params.max_prediction_error
+        there = [p for p in switcher._locations(end)
+                 if np.linalg.norm(unused.positions[p] - predicted) <= params.max_prediction_error
                  and np.linalg.norm(unused.positions[p] - positions[end - 1, col]) <= params.max_distance]
-        return bool(there) and not any(fits(end, col, unused.positions[p]) for p in there)
+        return bool(there) and not any(switcher.fits(end, col, unused.positions[p]) for p in there)
 
     # runs of three or more samples that stop before the session does, at frame `end`
-    end_frame, end_column = np.nonzero(present[2:-1] & present[1:-2] & present[:-3] & ~present[3:] & on_rope[None, :])
+    end_frame, end_column = np.nonzero(present[2:-1] & present[1:-2] & present[:-3] & ~present[3:]
+                                       & switcher.on_rope[None, :])
     for end, col in zip((end_frame + 3).tolist(), end_column.tolist()):
         if not refuted(end, col):
             continue
@@ -388,20 +448,87 @@ def switch_at_passes(
             chain = []
             for first in near:
                 if (available[first] and np.linalg.norm(unused.positions[first] - predicted) <= params.max_prediction_error
-                        and fits(frame, col, unused.positions[first])):
-                    chain = continuation(frame, col, first)
+                        and switcher.fits(frame, col, unused.positions[first])):
+                    chain = switcher.continuation(frame, col, first)
                     if len(chain) >= params.pass_gain * (end - frame) and len(chain) >= end - frame + params.min_fill_run:
                         break
                     chain = []
             if not chain:
                 continue
-            rows = np.arange(frame, frame + len(chain))
-            given_up[frame:end, col] = True
-            positions[frame:end, col] = np.nan
-            positions[rows, col] = unused.positions[chain]
-            provenance[frame:end, col] = Provenance.MISSING
-            provenance[rows, col] = Provenance.RECOVERED_UNUSED
-            present[rows, col] = True
-            available[chain] = False
+            switcher.switch(col, np.arange(frame, end), np.arange(frame, frame + len(chain)), chain)
             break
-    return traces.replace(positions=positions, provenance=provenance), _subset(unused, available), given_up
+    return switcher.result()
+
+
+def switch_at_jumps(
+    traces: LabeledTraces,
+    unused: UnlabeledFrames | None,
+    structure: RopeStructure,
+    params: UnusedParams = UnusedParams(),
+) -> tuple[LabeledTraces, UnlabeledFrames | None, np.ndarray]:
+    """Split a rope trace where it jumps from one marker to another, keeping the side the unused data continues.
+
+    A marker does not jump: a sample more than ``min_jump`` from the
+    trace's constant-velocity prediction (eq. 3.1, s = 2; the tracker
+    matches within ``TrackParams.search_radius`` of it) starts another
+    marker's run. It arises where 3.4.4 grows a gap from both ends and the
+    two growths meet on different markers, or where a lost trace is found
+    again on its rope neighbour's neighbour as a ribbon folds. At a jump
+    between the run before frame ``f`` and the run from ``f``, each is
+    continued through the unused data across the other
+    (:meth:`_Switcher.continuation`, unbounded by ``max_distance``: the
+    velocity is known), the later run forwards from ``f`` and the earlier
+    backwards from ``f - 1``. The trace keeps the side whose continuation
+    is longer, by at least ``min_fill_run`` frames: it gives up the other
+    run whole and takes the continuation instead.
+
+    Returns
+    -------
+    (LabeledTraces, UnlabeledFrames or None, (F, M) bool)
+        As :func:`switch_at_passes`.
+    """
+    switcher = _switcher(traces, unused, structure, params)
+    if switcher is None:
+        return traces, unused, np.zeros(traces.provenance.shape, dtype=bool)
+    positions, present = switcher.positions, switcher.present
+
+    def longest(frame: int, col: int, step: int) -> list[int]:
+        """The longest continuation of ``col``'s samples before ``frame`` (after it, ``step = -1``) through the unused data."""
+        previous, before = positions[frame - step, col], positions[frame - 2 * step, col]
+        predicted = 2.0 * previous - before  # eq. 3.1, s = 2
+        best: list[int] = []
+        for p in switcher._locations(frame):
+            if (switcher.available[p] and np.linalg.norm(unused.positions[p] - predicted) <= params.whip_radius
+                    and switcher.fits(frame, col, unused.positions[p])):
+                chain = switcher.continuation(frame, col, p, step, reach=np.inf)
+                best = chain if len(chain) > len(best) else best
+        return best
+
+    # samples f - 2 .. f + 1 present, and the one at f far from where f - 2 and f - 1 carry the trace
+    inside = present[:-3] & present[1:-2] & present[2:-1] & present[3:] & switcher.on_rope[None, :]
+    jump_frame, jump_column = np.nonzero(inside)
+    jump_frame = jump_frame + 2
+    miss = np.linalg.norm(positions[jump_frame, jump_column] - 2.0 * positions[jump_frame - 1, jump_column]
+                          + positions[jump_frame - 2, jump_column], axis=-1)
+    jump_frame, jump_column = jump_frame[miss > params.min_jump], jump_column[miss > params.min_jump]
+    starts = np.zeros(present.shape, dtype=bool)  # a run starts at each gap's end and at each jump
+    starts[jump_frame, jump_column] = True
+
+    def run(first: int, col: int, step: int) -> np.ndarray:
+        """Frames of ``col``'s run from ``first`` on (back in time: ``step = -1``) up to a gap or a jump."""
+        frames = [first]
+        while 0 <= frames[-1] + step < traces.n_frames and present[frames[-1] + step, col] and not (
+                starts[frames[-1] + step, col] if step > 0 else starts[frames[-1], col]):
+            frames.append(frames[-1] + step)
+        return np.array(frames)
+
+    for frame, col in zip(jump_frame.tolist(), jump_column.tolist()):
+        if not (present[frame - 1, col] and present[frame, col]):
+            continue  # one side given up at an earlier jump
+        forward, backward = longest(frame, col, 1), longest(frame - 1, col, -1)
+        if abs(len(forward) - len(backward)) < params.min_fill_run:
+            continue
+        step, chain = (1, forward) if len(forward) > len(backward) else (-1, backward)
+        first = frame if step > 0 else frame - 1
+        switcher.switch(col, run(first, col, step), first + step * np.arange(len(chain)), chain)
+    return switcher.result()

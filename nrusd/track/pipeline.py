@@ -37,7 +37,12 @@ from nrusd.repair.gaps import GapParams, fill_gaps
 from nrusd.repair.stretch import is_stretched
 from nrusd.repair.swaps import METHODS as SWAP_METHODS
 from nrusd.repair.swaps import SwapParams, repair_swaps
-from nrusd.repair.unused import UnusedParams, add_unused, switch_at_passes
+from nrusd.repair.unused import (
+    UnusedParams,
+    add_unused,
+    switch_at_jumps,
+    switch_at_passes,
+)
 from nrusd.rope.structure import RopeStructure
 from nrusd.track.actor import RopeSelection, track_rope_and_actor
 from nrusd.track.structure import (
@@ -308,16 +313,20 @@ def reconstruct_ropes(
     is_disputed = np.isin(tracked.unused_source, tracked.disputed)
     unused, _ = unused_frames(tracked.unused, is_disputed)
     disputed, _ = unused_frames(tracked.unused, ~is_disputed)
-    rounds_report, n_swaps, n_recovered, n_switched = [], 0, 0, 0
+    rounds_report, n_swaps, n_recovered = [], 0, 0
+    n_switched = {"switched_at_passes": 0, "switched_at_jumps": 0}
     checks, rounds, estimate = [], 0, None
     for rounds in range(1, params.max_rounds + 1):
         before = traces.provenance.copy()
         traces, swap_report = repair_swaps(traces, structure, params.swaps, method=params.swap_method)
-        switched, unused, given_up = switch_at_passes(traces, unused, structure, params.unused)
-        if given_up.any():  # the samples given up are unused data again
-            unused = merge_frames(unused, unused_frames(frames, ~np.isin(np.arange(frames.n_points),
-                                                                          match_source(traces, frames)[given_up]))[0])
-        traces = switched
+        switched_traces = {}
+        for name, switch in (("switched_at_passes", switch_at_passes), ("switched_at_jumps", switch_at_jumps)):
+            switched, unused, given_up = switch(traces, unused, structure, params.unused)
+            if given_up.any():  # the samples given up are unused data again
+                unused = merge_frames(unused, unused_frames(frames, ~np.isin(np.arange(frames.n_points),
+                                                                              match_source(traces, frames)[given_up]))[0])
+            switched_traces[name] = int(given_up.any(axis=0).sum())
+            traces = switched
         n_before = unused.n_points
         traces, remaining = add_unused(traces, unused, structure, params.unused, estimate=estimate)
         unused = remaining if remaining is not None else unused
@@ -327,12 +336,12 @@ def reconstruct_ropes(
         added = n_before - unused.n_points
         n_swaps += swap_report.n_swaps
         n_recovered += added
-        switched_traces = int(given_up.any(axis=0).sum())
-        n_switched += switched_traces
+        for name, count in switched_traces.items():
+            n_switched[name] += count
         rounds_report.append({"round": rounds, "swaps": swap_report.n_swaps, "swap_candidates": swap_report.n_candidates,
-                              "recovered_unused": added, "switched_at_passes": switched_traces, "ropes": checks,
+                              "recovered_unused": added, **switched_traces, "ropes": checks,
                               "messages": list(swap_report.messages)})
-        unchanged = (swap_report.n_swaps == 0 and added == 0 and not given_up.any()
+        unchanged = (swap_report.n_swaps == 0 and added == 0 and not any(switched_traces.values())
                      and np.array_equal(before, kept.provenance))
         if all(row["converged"] for row in checks) or unchanged or rounds == params.max_rounds:
             break
@@ -348,7 +357,7 @@ def reconstruct_ropes(
         "n_actor_markers": 0 if actor is None else int(actor.traces.n_markers),
         "swaps": n_swaps,
         "recovered_unused": n_recovered,
-        "switched_at_passes": n_switched,
+        **n_switched,
         "disputed": int(disputed.n_points),
         "unused_left": int(unused.n_points),
         "converged": converged.tolist(),
