@@ -275,21 +275,22 @@ def test_a_trace_that_jumps_to_another_marker_keeps_the_side_its_unused_data_car
     np.testing.assert_array_equal(switched.positions[:, :2], traces.positions[:, :2])
 
 
-def test_a_jump_is_left_where_both_sides_carry_on_about_as_far_or_neither_does():
-    # the other marker seen for the 41 frames before the jump, the end for 40 after it: either may be right
+def test_a_jump_is_left_where_the_run_before_it_does_not_go_on():
+    # the end hidden after the jump, the other marker seen for the 41 frames before it (dangling-ropes
+    # seed 58): that the later run's marker was in view before proves nothing about whose it is
     traces, unused, structure, _ = _jumping_end_scene(other_seen_before=41)
-    keep = unused.frame_of_point() < 81
+    keep = unused.frame_of_point() < 41
     unused = cloud(traces.n_frames, {f: [p] for f, p in zip(unused.frame_of_point()[keep], unused.positions[keep])},
                    traces.meta)
-    _, left, given_up = switch_at_jumps(traces, unused, structure)
-    assert not given_up.any() and left.n_points == unused.n_points == 81
-    # the end seen on to the last frame (59 frames): its side wins
+    switched, left, given_up = switch_at_jumps(traces, unused, structure)
+    assert not given_up.any() and left.n_points == unused.n_points == 41
+    np.testing.assert_array_equal(switched.positions, traces.positions)
+    # nothing unused: the same
+    _, _, given_up = switch_at_jumps(traces, cloud(traces.n_frames, {0: [[5.0, 5.0, 5.0]]}, traces.meta), structure)
+    assert not given_up.any()
+    # the end seen on after the jump: it takes its marker back, whatever was seen before
     _, _, given_up = switch_at_jumps(*_jumping_end_scene(other_seen_before=41)[:3])
     assert given_up[41:81, 2].all() and given_up.sum() == 40
-    # nothing unused: no side carries on
-    switched, _, given_up = switch_at_jumps(traces, cloud(traces.n_frames, {0: [[5.0, 5.0, 5.0]]}, traces.meta), structure)
-    assert not given_up.any()
-    np.testing.assert_array_equal(switched.positions, traces.positions)
 
 
 def test_a_jump_gives_up_only_the_run_up_to_the_next_jump():
@@ -316,3 +317,43 @@ def test_a_continuation_goes_on_through_a_whip_where_only_one_location_is_near()
     np.testing.assert_array_equal(switched.positions[41:, 2], stepped[41:])
     _, _, given_up = switch_at_jumps(traces, unused, structure, UnusedParams(whip_radius=0.0))
     assert not given_up.any()  # the way on stops at the step, 4 frames: not enough to show which side is right
+
+
+def _crossing_ends_scene():
+    """Two ropes (anchor, end) whose ends cross at frame 40; the end traces swapped there.
+
+    Rope A's end stays at (0.02, 1.82, 0); rope B's end passes it 1 cm away
+    at frame 40, moving 4 mm per frame in x, and leaves eq. 3.4's reach of
+    A's anchor at frame 69. A's trace holds B's end from frame 40 to 68,
+    B's trace A's end from 40 on; B's end is unused from frame 69.
+    Returns (traces, unused, structure, truth (F, 4, 3)).
+    """
+    n_frames, t = 100, np.arange(100)
+    meta = CaptureMeta(rate=100.0, source_format="synthetic")
+    truth = np.zeros((n_frames, 4, 3))
+    truth[:, 0] = [0.0, 2.0, 0.0]
+    truth[:, 1] = [0.02, 1.82, 0.0]
+    truth[:, 2] = [0.12, 2.0, 0.0]
+    truth[:, 3] = np.column_stack([0.02 + 0.004 * (t - 40), np.full(n_frames, 1.82), np.full(n_frames, 0.01)])
+    truth[:35, 3] = np.nan  # B's end is seen from frame 35
+    positions = truth.copy()
+    positions[40:69, 1] = truth[40:69, 3]
+    positions[69:, 1] = np.nan
+    positions[40:, 3] = truth[40:, 1]
+    structure = RopeStructure((np.array([0, 1]), np.array([2, 3])), (np.array([0.2]), np.array([0.21])))
+    unused = cloud(n_frames, {f: [truth[f, 3]] for f in range(69, n_frames)}, meta)
+    return LabeledTraces.from_positions(positions, meta), unused, structure, truth
+
+
+def test_traces_swapped_where_two_ropes_touch_are_exchanged_back_at_the_pass():
+    # dangling-ropes seed 20: the ropes touch, so no segment stretches and 3.4.2's test sees no swap; the
+    # wrong run ends where B's end leaves A's reach, and B's end goes on in the unused data
+    traces, unused, structure, truth = _crossing_ends_scene()
+    switched, left, given_up = switch_at_passes(traces, unused, structure)
+    np.testing.assert_array_equal(switched.positions, truth)
+    assert (switched.provenance[69:, 3] == Provenance.RECOVERED_UNUSED).all()
+    assert not given_up.any() and left.n_points == 0
+    # B's end hidden after frame 75: 6 frames on are not twice the 29 frames exchanged
+    short = cloud(traces.n_frames, {f: [truth[f, 3]] for f in range(69, 75)}, traces.meta)
+    switched, _, _ = switch_at_passes(traces, short, structure)
+    np.testing.assert_array_equal(switched.positions, traces.positions)

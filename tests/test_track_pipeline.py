@@ -114,3 +114,18 @@ def test_the_bridged_consensus_labeling_disputes_a_latch_onto_a_lost_marker():
         params = RopeParams(track=dataclasses.replace(track, consensus_bridge=bridge), gaps=GapParams(method="midpoint"))
         accuracy[bridge] = reconstruct_ropes(scene.frames, params).report["labeling"]["accuracy"]
     assert accuracy[True] >= 0.999 and accuracy[False] < 0.99
+
+
+def test_rope_traces_swapped_where_two_ropes_touch_are_exchanged_back():
+    from nrusd.capture.rigs import make_scene
+    from nrusd.eval.traces import evaluate_traces
+    from nrusd.repair.gaps import GapParams
+
+    # seed 20: a rope's end and the next rope's fourth marker swap where the ropes touch, so nothing
+    # stretches there; the wrong run ends stretching, the end goes on in the unused data (98.51 % before)
+    scene = make_scene("dangling-ropes", seed=20, duration=10.0)
+    params = RopeParams(track=TrackParams(stationary_seconds=scene.stationary_frames / scene.rate),
+                        gaps=GapParams(method="midpoint"))
+    result = reconstruct_ropes(scene.frames, params)
+    assert result.report["labeling"]["accuracy"] >= 0.999 and result.report["switched_at_passes"] >= 2
+    assert evaluate_traces(result.traces, scene.truth, result.structure)["stretch"]["stretched_where_truth_is_not"] == 0

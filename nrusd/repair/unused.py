@@ -324,11 +324,16 @@ class _Switcher:
     def fits(self, frame: int, col: int, point: np.ndarray) -> bool:
         return _fits(self.positions, self._incident, self._pairs, self._limit, frame, col, point)
 
-    def _locations(self, frame: int) -> range:
+    def locations(self, frame: int) -> range:
+        """Indices of the unused locations in ``frame``."""
         return range(self.unused.frame_offsets[frame], self.unused.frame_offsets[frame + 1])
 
-    def continuation(self, frame: int, col: int, first: int, step: int = 1, reach: float | None = None) -> list[int]:
-        """Unused locations that carry ``col`` on from ``frame``, starting with ``first`` (``step = -1``: back in time).
+    def predicted(self, frame: int, col: int) -> np.ndarray:
+        """(3,) where ``col``'s samples at ``frame - 2`` and ``frame - 1`` carry it (eq. 3.1, s = 2)."""
+        return 2.0 * self.positions[frame - 1, col] - self.positions[frame - 2, col]
+
+    def continuation(self, frame: int, col: int, first: int, reach: float | None = None) -> list[int]:
+        """Unused locations that carry ``col`` on from ``frame``, starting with ``first``.
 
         Frame after frame, the location nearest the constant-velocity
         prediction (eq. 3.1, s = 2) within ``max_prediction_error`` and
@@ -338,19 +343,19 @@ class _Switcher:
         """
         params, locations = self.params, self.unused.positions
         reach = params.max_distance if reach is None else reach
-        chain, previous, before = [first], self.positions[frame - step, col], self.positions[frame - 2 * step, col]
+        chain, previous, before = [first], self.positions[frame - 1, col], self.positions[frame - 2, col]
         point = locations[first]
-        for g in range(frame + step, self.traces.n_frames if step > 0 else -1, step):
+        for g in range(frame + 1, self.traces.n_frames):
             before, previous = previous, point
             predicted = 2.0 * previous - before  # eq. 3.1, s = 2
             best, best_error = -1, params.max_prediction_error
-            for p in self._locations(g):
+            for p in self.locations(g):
                 error = np.linalg.norm(locations[p] - predicted)
                 if (self.available[p] and error <= best_error and np.linalg.norm(locations[p] - previous) <= reach
                         and self.fits(g, col, locations[p])):
                     best, best_error = p, error
             if best < 0:  # a whip: the velocity changes faster than the gate, but only one location is near
-                near = [p for p in self._locations(g) if np.linalg.norm(locations[p] - predicted) <= params.whip_radius]
+                near = [p for p in self.locations(g) if np.linalg.norm(locations[p] - predicted) <= params.whip_radius]
                 if len(near) == 1 and self.available[near[0]] and self.fits(g, col, locations[near[0]]):
                     best = near[0]
             if best < 0:
@@ -358,6 +363,17 @@ class _Switcher:
             chain.append(best)
             point = locations[best]
         return chain
+
+    def longest_continuation(self, frame: int, col: int, radius: float, reach: float | None = None) -> list[int]:
+        """The longest :meth:`continuation` of ``col``'s samples before ``frame`` from a location within ``radius``
+        of their prediction that fits the rope."""
+        predicted, best = self.predicted(frame, col), []
+        for p in self.locations(frame):
+            if (self.available[p] and np.linalg.norm(self.unused.positions[p] - predicted) <= radius
+                    and self.fits(frame, col, self.unused.positions[p])):
+                chain = self.continuation(frame, col, p, reach)
+                best = chain if len(chain) > len(best) else best
+        return best
 
     def switch(self, col: int, give_up: np.ndarray, rows: np.ndarray, chain: list[int]) -> None:
         """``col`` gives up its samples in frames ``give_up`` and takes the unused locations ``chain`` in frames ``rows``.
@@ -376,6 +392,11 @@ class _Switcher:
         self.present[rows, col] = True
         self.available[chain] = False
 
+    def exchange(self, a: int, b: int, rows: np.ndarray) -> None:
+        """Traces ``a`` and ``b`` exchange their samples in frames ``rows`` (3.4.2's swap)."""
+        for values in (self.positions, self.provenance, self.present):
+            values[rows, a], values[rows, b] = values[rows, b].copy(), values[rows, a].copy()
+
     def result(self) -> tuple[LabeledTraces, UnlabeledFrames, np.ndarray]:
         return (self.traces.replace(positions=self.positions, provenance=self.provenance),
                 _subset(self.unused, self.available), self.given_up)
@@ -389,25 +410,87 @@ def _switcher(traces: LabeledTraces, unused: UnlabeledFrames | None, structure: 
     return _Switcher(traces, unused, structure, params)
 
 
+def _switch_to_unused_at_pass(switcher: _Switcher, tree: cKDTree, separation: float, col: int, start: int,
+                              end: int) -> bool:
+    """:func:`switch_at_passes` through an unused location the run of ``col`` from ``start`` to ``end`` passed."""
+    params, positions = switcher.params, switcher.positions
+    frames = np.arange(max(start, 2), end)
+    passes = tree.query_ball_point(np.column_stack([positions[frames, col], frames * separation]),
+                                   params.min_pass_distance)
+    for frame, near in zip(frames.tolist(), passes):
+        predicted = switcher.predicted(frame, col)
+        for first in near:
+            point = switcher.unused.positions[first]
+            if not (switcher.available[first] and np.linalg.norm(point - predicted) <= params.max_prediction_error
+                    and switcher.fits(frame, col, point)):
+                continue
+            chain = switcher.continuation(frame, col, first)
+            if len(chain) >= params.pass_gain * (end - frame) and len(chain) >= end - frame + params.min_fill_run:
+                switcher.switch(col, np.arange(frame, end), np.arange(frame, frame + len(chain)), chain)
+                return True
+    return False
+
+
+def _exchange_at_pass(switcher: _Switcher, col: int, start: int, end: int) -> bool:
+    """:func:`switch_at_passes` by exchanging with another rope trace that the run of ``col`` passed."""
+    params, positions, present = switcher.params, switcher.positions, switcher.present
+    n_frames = len(positions)
+    passes = []  # (distance, frame, other trace): each trace's velocity carries it to the other's sample
+    for frame in range(max(start, 2), end):
+        others = np.nonzero(present[frame - 2:frame + 1].all(axis=0) & switcher.on_rope)[0]
+        distance = np.linalg.norm(positions[frame, others] - positions[frame, col], axis=-1)
+        for other, d in zip(others.tolist(), distance.tolist()):
+            if (other != col and d <= params.min_pass_distance
+                    and np.linalg.norm(positions[frame, other] - switcher.predicted(frame, col)) <= params.max_prediction_error
+                    and np.linalg.norm(positions[frame, col] - switcher.predicted(frame, other)) <= params.max_prediction_error):
+                passes.append((d, frame, other))
+    # the exchange runs to where col is found again: a trace found again is anchored by its rope (3.4.5)
+    found_again = end + int(np.argmax(present[end:, col])) if present[end:, col].any() else n_frames
+    for _, frame, other in sorted(passes):  # the closest pass first: where the two crossed
+        rows = np.arange(frame, found_again)
+        switcher.exchange(col, other, rows)
+        chain = []
+        if (all(switcher.fits(g, col, positions[g, col]) for g in rows if present[g, col])
+                and all(switcher.fits(g, other, positions[g, other]) for g in range(frame, end))):
+            chain = switcher.longest_continuation(end, other, params.max_prediction_error)
+        if len(chain) >= params.min_fill_run and len(chain) >= (params.pass_gain - 1) * (end - frame):
+            switcher.switch(other, np.zeros(0, dtype=np.int64), np.arange(end, end + len(chain)), chain)
+            return True
+        switcher.exchange(col, other, rows)  # undone
+    return False
+
+
 def switch_at_passes(
     traces: LabeledTraces,
     unused: UnlabeledFrames | None,
     structure: RopeStructure,
     params: UnusedParams = UnusedParams(),
 ) -> tuple[LabeledTraces, UnlabeledFrames | None, np.ndarray]:
-    """Let a rope trace follow the unused location it passed, where that carries it much further (3.4.2 with 3.4.4).
+    """Let a rope trace follow the marker it passed, where that carries it much further (3.4.2 with 3.4.4).
 
     Where two markers pass close, a tracker can go on with the wrong one:
     a rope end follows another rope's end whose own trace was lost, no
     segment stretches, and its own marker's locations are left unused. It
     shows afterwards: the wrong run ends soon (the other marker moves away,
     eq. 3.4 refuses it) and the trace is lost, while its marker goes on in
-    the unused data. At every frame ``f`` where an unused location lies
-    within ``min_pass_distance`` of a rope trace's sample, the trace's
-    continuation through the unused data from that location
-    (:meth:`_Switcher.continuation`) is compared with its run from ``f``:
-    the trace switches to it if it lasts at least ``pass_gain`` times as
-    long and ``min_fill_run`` frames longer.
+    the unused data. Such a run, ending at ``end`` where the marker is still
+    in view but would stretch the rope, is undone at a pass:
+
+    - at a frame ``f`` where an unused location lies within
+      ``min_pass_distance`` of the trace's sample, the trace's continuation
+      through the unused data from that location
+      (:meth:`_Switcher.continuation`) replaces its run from ``f`` if it
+      lasts at least ``pass_gain`` times as long and ``min_fill_run``
+      frames longer;
+    - else, at the frame ``f`` where another rope trace's sample lies
+      closest, within that distance, and each trace's velocity carries it
+      to the other's sample, the two exchange their samples from ``f`` up to where the
+      trace is found again (3.4.2's swap), if every exchanged sample fits
+      its new rope (eq. 3.4) and the other trace then goes on from ``end``
+      through the unused data for ``min_fill_run`` frames, and ``pass_gain
+      - 1`` times the exchanged run. Where the two ropes touch, no segment
+      stretches and 3.4.2's stretch test sees no swap (dangling-ropes seed
+      20: 98.51 -> 100 %).
 
     Returns
     -------
@@ -418,7 +501,7 @@ def switch_at_passes(
     switcher = _switcher(traces, unused, structure, params)
     if switcher is None:
         return traces, unused, np.zeros(traces.provenance.shape, dtype=bool)
-    positions, present, available = switcher.positions, switcher.present, switcher.available
+    positions, present = switcher.positions, switcher.present
     n_frames = traces.n_frames
     separation = 10.0 * params.max_distance + 1e3
     tree = cKDTree(np.column_stack([unused.positions, unused.frame_of_point() * separation]))
@@ -427,8 +510,8 @@ def switch_at_passes(
         """The marker of ``col``'s run that stops at ``end`` is still there, and would stretch the rope."""
         if end >= n_frames or end < 2:
             return False
-        predicted = 2.0 * positions[end - 1, col] - positions[end - 2, col]
-        there = [p for p in switcher._locations(end)
+        predicted = switcher.predicted(end, col)
+        there = [p for p in switcher.locations(end)
                  if np.linalg.norm(unused.positions[p] - predicted) <= params.max_prediction_error
                  and np.linalg.norm(unused.positions[p] - positions[end - 1, col]) <= params.max_distance]
         return bool(there) and not any(switcher.fits(end, col, unused.positions[p]) for p in there)
@@ -437,26 +520,11 @@ def switch_at_passes(
     end_frame, end_column = np.nonzero(present[2:-1] & present[1:-2] & present[:-3] & ~present[3:]
                                        & switcher.on_rope[None, :])
     for end, col in zip((end_frame + 3).tolist(), end_column.tolist()):
-        if not refuted(end, col):
-            continue
+        if present[end, col] or not present[end - 1, col] or not refuted(end, col):
+            continue  # changed by an exchange, or not refuted
         start = end - int(np.argmin(present[end - 1::-1, col])) if not present[:end, col].all() else 0
-        frames = np.arange(max(start, 2), end)
-        passes = tree.query_ball_point(np.column_stack([positions[frames, col], frames * separation]),
-                                       params.min_pass_distance)
-        for frame, near in zip(frames.tolist(), passes):
-            predicted = 2.0 * positions[frame - 1, col] - positions[frame - 2, col]
-            chain = []
-            for first in near:
-                if (available[first] and np.linalg.norm(unused.positions[first] - predicted) <= params.max_prediction_error
-                        and switcher.fits(frame, col, unused.positions[first])):
-                    chain = switcher.continuation(frame, col, first)
-                    if len(chain) >= params.pass_gain * (end - frame) and len(chain) >= end - frame + params.min_fill_run:
-                        break
-                    chain = []
-            if not chain:
-                continue
-            switcher.switch(col, np.arange(frame, end), np.arange(frame, frame + len(chain)), chain)
-            break
+        if not _switch_to_unused_at_pass(switcher, tree, separation, col, start, end):
+            _exchange_at_pass(switcher, col, start, end)
     return switcher.result()
 
 
@@ -466,21 +534,24 @@ def switch_at_jumps(
     structure: RopeStructure,
     params: UnusedParams = UnusedParams(),
 ) -> tuple[LabeledTraces, UnlabeledFrames | None, np.ndarray]:
-    """Split a rope trace where it jumps from one marker to another, keeping the side the unused data continues.
+    """Split a rope trace where it jumps from one marker to another, where its marker goes on in the unused data.
 
     A marker does not jump: a sample more than ``min_jump`` from the
     trace's constant-velocity prediction (eq. 3.1, s = 2; the tracker
     matches within ``TrackParams.search_radius`` of it) starts another
     marker's run. It arises where 3.4.4 grows a gap from both ends and the
     two growths meet on different markers, or where a lost trace is found
-    again on its rope neighbour's neighbour as a ribbon folds. At a jump
-    between the run before frame ``f`` and the run from ``f``, each is
-    continued through the unused data across the other
-    (:meth:`_Switcher.continuation`, unbounded by ``max_distance``: the
-    velocity is known), the later run forwards from ``f`` and the earlier
-    backwards from ``f - 1``. The trace keeps the side whose continuation
-    is longer, by at least ``min_fill_run`` frames: it gives up the other
-    run whole and takes the continuation instead.
+    again on the marker two along as a ribbon folds. A trace's identity
+    comes from the stationary prefix and flows forward in time, so the run
+    after the jump is the suspect: if the run before it goes on through
+    the unused data (:meth:`_Switcher.continuation`, from a location within
+    ``whip_radius`` of the prediction and unbounded by ``max_distance``: the
+    velocity is known) for ``min_fill_run`` frames, the trace gives up the
+    run after the jump, up to a gap or the next jump, and takes that
+    continuation. A run before the jump that does not go on proves nothing:
+    the trace's marker may just be hidden (dangling-ropes seed 58: taking
+    the later run's way back through the unused data instead gave up 21
+    right samples).
 
     Returns
     -------
@@ -491,19 +562,6 @@ def switch_at_jumps(
     if switcher is None:
         return traces, unused, np.zeros(traces.provenance.shape, dtype=bool)
     positions, present = switcher.positions, switcher.present
-
-    def longest(frame: int, col: int, step: int) -> list[int]:
-        """The longest continuation of ``col``'s samples before ``frame`` (after it, ``step = -1``) through the unused data."""
-        previous, before = positions[frame - step, col], positions[frame - 2 * step, col]
-        predicted = 2.0 * previous - before  # eq. 3.1, s = 2
-        best: list[int] = []
-        for p in switcher._locations(frame):
-            if (switcher.available[p] and np.linalg.norm(unused.positions[p] - predicted) <= params.whip_radius
-                    and switcher.fits(frame, col, unused.positions[p])):
-                chain = switcher.continuation(frame, col, p, step, reach=np.inf)
-                best = chain if len(chain) > len(best) else best
-        return best
-
     # samples f - 2 .. f + 1 present, and the one at f far from where f - 2 and f - 1 carry the trace
     inside = present[:-3] & present[1:-2] & present[2:-1] & present[3:] & switcher.on_rope[None, :]
     jump_frame, jump_column = np.nonzero(inside)
@@ -511,24 +569,17 @@ def switch_at_jumps(
     miss = np.linalg.norm(positions[jump_frame, jump_column] - 2.0 * positions[jump_frame - 1, jump_column]
                           + positions[jump_frame - 2, jump_column], axis=-1)
     jump_frame, jump_column = jump_frame[miss > params.min_jump], jump_column[miss > params.min_jump]
-    starts = np.zeros(present.shape, dtype=bool)  # a run starts at each gap's end and at each jump
-    starts[jump_frame, jump_column] = True
-
-    def run(first: int, col: int, step: int) -> np.ndarray:
-        """Frames of ``col``'s run from ``first`` on (back in time: ``step = -1``) up to a gap or a jump."""
-        frames = [first]
-        while 0 <= frames[-1] + step < traces.n_frames and present[frames[-1] + step, col] and not (
-                starts[frames[-1] + step, col] if step > 0 else starts[frames[-1], col]):
-            frames.append(frames[-1] + step)
-        return np.array(frames)
-
+    is_jump = np.zeros(present.shape, dtype=bool)
+    is_jump[jump_frame, jump_column] = True
     for frame, col in zip(jump_frame.tolist(), jump_column.tolist()):
         if not (present[frame - 1, col] and present[frame, col]):
-            continue  # one side given up at an earlier jump
-        forward, backward = longest(frame, col, 1), longest(frame - 1, col, -1)
-        if abs(len(forward) - len(backward)) < params.min_fill_run:
+            continue  # given up at an earlier jump
+        chain = switcher.longest_continuation(frame, col, params.whip_radius, reach=np.inf)
+        if len(chain) < params.min_fill_run:
             continue
-        step, chain = (1, forward) if len(forward) > len(backward) else (-1, backward)
-        first = frame if step > 0 else frame - 1
-        switcher.switch(col, run(first, col, step), first + step * np.arange(len(chain)), chain)
+        # the run after the jump, up to a gap or the next jump
+        later = present[frame:, col] & ~is_jump[frame:, col]
+        later[0] = True
+        length = int(np.argmin(later)) if not later.all() else len(later)
+        switcher.switch(col, frame + np.arange(length), frame + np.arange(len(chain)), chain)
     return switcher.result()

@@ -325,7 +325,8 @@ def reconstruct_ropes(
             if given_up.any():  # the samples given up are unused data again
                 unused = merge_frames(unused, unused_frames(frames, ~np.isin(np.arange(frames.n_points),
                                                                               match_source(traces, frames)[given_up]))[0])
-            switched_traces[name] = int(given_up.any(axis=0).sum())
+            same = (switched.positions == traces.positions) | (np.isnan(switched.positions) & np.isnan(traces.positions))
+            switched_traces[name] = int((~same.all(axis=(0, 2))).sum())  # traces changed
             traces = switched
         n_before = unused.n_points
         traces, remaining = add_unused(traces, unused, structure, params.unused, estimate=estimate)
