@@ -171,3 +171,41 @@ def test_a_run_that_stretches_only_across_a_gap_goes_to_the_lost_trace_it_fits()
     np.testing.assert_array_equal(repaired.positions[50:, 5], positions[50:, 5])
     assert np.isnan(repaired.positions[50:, [1, 2]]).all()
     np.testing.assert_array_equal(repaired.positions[:50], tracked[:50])
+
+
+def _folding_rope():
+    """(truth (F, 5, 3), structure): a 5-marker rope hanging straight, 0.2 m segments; from frame 50 its
+    end swings up around marker 3, passing 2 cm from marker 2 and on out to the side."""
+    t = np.arange(N_FRAMES)
+    positions = np.zeros((N_FRAMES, 5, 3))
+    for k in range(5):
+        positions[:, k] = np.column_stack([0.02 * np.sin(t / 9.0), np.full(N_FRAMES, -0.2 * k), np.zeros(N_FRAMES)])
+    structure = RopeStructure.from_positions([np.arange(5)], positions[0])
+    angle = 0.1 + 0.03 * (t[50:] - 50)  # from straight up
+    positions[50:, 4] = positions[50:, 3] + 0.2 * np.column_stack([np.sin(angle), np.cos(angle), np.zeros(len(angle))])
+    return positions, structure
+
+
+def test_a_marker_inside_a_folding_rope_hands_its_own_rope_ends_run_back():
+    # ribbon seed 23: as the rope folds, the trace of marker 2 carries on with the end, whose own trace is
+    # lost, and marker 2 is hidden; its segment to marker 1 stretches as the end swings on
+    positions, structure = _folding_rope()
+    tracked = positions.copy()
+    tracked[48:, 4] = np.nan
+    tracked[50:, 2] = positions[50:, 4]
+    repaired, report = repair_swaps(LabeledTraces.from_positions(tracked, CaptureMeta(rate=100.0)), structure)
+    assert report.swaps[:, 1:].tolist() == [[2, 4]]
+    np.testing.assert_array_equal(repaired.positions[50:, 4], positions[50:, 4])
+    assert np.isnan(repaired.positions[50:, 2]).all()
+    np.testing.assert_array_equal(repaired.positions[:48], tracked[:48])
+
+
+def test_a_marker_does_not_hand_its_run_to_the_lost_end_next_to_it():
+    # marker 3's trace holds the folded end's location and the end's trace is lost: the end's one segment
+    # is marker 3's own, so nothing could check the move
+    positions, structure = _folding_rope()
+    tracked = positions.copy()
+    tracked[48:, 4] = np.nan
+    tracked[50:, 3] = positions[50:, 4]
+    _, report = repair_swaps(LabeledTraces.from_positions(tracked, CaptureMeta(rate=100.0)), structure)
+    assert not (report.swaps[:, 1:] == [3, 4]).all(axis=1).any()

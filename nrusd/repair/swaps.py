@@ -31,7 +31,13 @@ fits the lost trace's segment there and leaves fewer segments stretched
 over the ``n_after`` frames from it; the run moves back to where moving it
 would stretch more than leaving it. A rope end that took the end of
 another rope whose trace was lost passes every other test
-(dangling-ropes seeds 26 and 28: 98.70 and 98.73 % -> 100 %).
+(dangling-ropes seeds 26 and 28: 98.70 and 98.73 % -> 100 %). Where a rope
+folds, a marker inside the rope can likewise carry on with its own rope's
+end two or more places along, whose trace was lost (ribbon seed 23: 97.79
+-> 99.98 %); a trace inside the rope hands its run only to a lost end of
+its own rope that it is not next to (the segment it would take must be
+there to check): to another rope's end, the tip-crossing case moved the
+wrong trace.
 
 An accepted exchange applies from the frame after the two markers came
 closest (where the labels crossed) until the first frame where it would
@@ -239,6 +245,7 @@ class _CaseRepair:
         self.index_of[self.columns] = np.arange(len(self.columns))
         self.pairs, self.rest, self.is_span = _segments_and_spans(structure)
         self.incident = [np.nonzero((self.pairs == c).any(axis=1))[0] for c in range(traces.n_markers)]
+        self.rope_of = structure.rope_of_trace(traces.n_markers)
         self.is_end = np.zeros(traces.n_markers, dtype=bool)  # rope ends: one segment, the other side free
         for rope in structure.ropes:
             if len(rope) > 1:
@@ -331,16 +338,19 @@ class _CaseRepair:
         return None
 
     def try_lost_partner(self, frame: int, x: int) -> tuple[int, int, int] | None:
-        """Move the run of rope end ``x`` stretched at ``frame`` into a lost rope end it fits, if that corrects
-        the stretch (rules (1) and (2) of 3.4.2 with the lost trace's segment in place of its stretched one)."""
+        """Move the run of rope trace ``x`` stretched at ``frame`` into a lost rope end it fits, if that corrects
+        the stretch (rules (1) and (2) of 3.4.2 with the lost trace's segment in place of its stretched one).
+
+        A rope end may hand its run to any rope's lost end, a trace inside a
+        rope only to its own rope's, and neither to the end next to it."""
         alpha = self.params.alpha
         sample = self.positions[frame]
-        if not self.is_end[x]:
-            return None
         lost = self.columns[np.isnan(sample[self.columns, 0]) & self.is_end[self.columns]]
+        if not self.is_end[x]:
+            lost = lost[self.rope_of[lost] == self.rope_of[x]]
         for partner in lost.tolist():
             neighbours = [int(n) for s in self.incident[partner] if not self.is_span[s] for n in self.pairs[s] if n != partner]
-            if np.isnan(sample[neighbours, 0]).any():
+            if x in neighbours or np.isnan(sample[neighbours, 0]).any():
                 continue  # the lost trace's segment must be there to check the move against
             related = np.union1d(self.incident[x], self.incident[partner])
             trial = sample.copy()
