@@ -623,3 +623,38 @@ def test_lost_actor_traces_are_found_again_where_their_body_links_hold():
     # took the free hand markers beside them (rope 90.96 %); with body links both hands come back
     rope, actor = separated_jump_rope(9)
     assert rope >= 0.99 and actor >= 0.99
+
+
+def _turning_wand(n_frames: int = 100):
+    """(actor traces (F, 3, 3), rope traces (F, 2, 3)): a wand of three markers 0.25 m apart turning about its
+    handle, and a rope hanging 0.15 m below its tip; rope trace 0 holds the wand's middle marker in frames 20-59,
+    while the wand's middle trace is lost, rope trace 1 the rope's next marker throughout."""
+    t = np.arange(n_frames)
+    angle = 0.02 * t
+    along = np.column_stack([np.cos(angle), np.sin(angle), np.zeros(n_frames)])
+    wand = np.stack([k * 0.25 * along + [0.0, 1.3, 0.0] for k in range(3)], axis=1)
+    rope = np.stack([wand[:, 2] + [0.0, -0.15, 0.0], wand[:, 2] + [0.0, -0.30, 0.0]], axis=1)
+    actor_positions, rope_positions = wand.copy(), rope.copy()
+    actor_positions[20:60, 1] = np.nan
+    rope_positions[20:60, 0] = wand[20:60, 1]
+    meta = CaptureMeta(rate=100.0)
+    return (LabeledTraces.from_positions(actor_positions, meta), LabeledTraces.from_positions(rope_positions, meta),
+            wand, rope)
+
+
+def test_a_rope_run_that_keeps_a_lost_actor_markers_body_links_goes_to_that_marker():
+    from nrusd.track.actor import hand_rigid_runs_to_actor
+
+    # ribbon seed 22: the ribbon's first trace, lost by the wand's tip, was found again on the wand's middle
+    # marker, whose trace the turning wand had left behind (94.08 % before)
+    actor, rope, wand, truth = _turning_wand()
+    links = (np.array([[0, 1], [0, 2], [1, 0], [1, 2], [2, 1], [2, 0]]), np.array([0.25, 0.5, 0.25, 0.25, 0.25, 0.5]))
+    rope_after, actor_after, n_moved = hand_rigid_runs_to_actor(rope, actor, links, 0.03, 5)
+    assert n_moved == 40
+    np.testing.assert_array_equal(actor_after.positions, wand)
+    assert (actor_after.provenance[20:60, 1] == Provenance.SWAPPED).all()
+    assert np.isnan(rope_after.positions[20:60, 0]).all() and (rope_after.provenance[20:60, 0] == Provenance.MISSING).all()
+    np.testing.assert_array_equal(rope_after.positions[:, 1], truth[:, 1])  # the rope marker beside the wand stays
+    # off with no tolerance; and a run shorter than min_run stays where it is
+    assert hand_rigid_runs_to_actor(rope, actor, links, 0.0, 5)[2] == 0
+    assert hand_rigid_runs_to_actor(rope, actor, links, 0.03, 41)[2] == 0

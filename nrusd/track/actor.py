@@ -22,7 +22,7 @@ from typing import Callable
 import numpy as np
 from scipy.spatial import cKDTree
 
-from nrusd.capture.model import LabeledTraces, UnlabeledFrames
+from nrusd.capture.model import LabeledTraces, Provenance, UnlabeledFrames
 from nrusd.errors import ParameterError, require
 from nrusd.rope.structure import RopeStructure
 from nrusd.track.structure import StructuralEstimate, structure_from_rest
@@ -89,6 +89,8 @@ class SeparatedTracks:
     rope: TrackResult
     actor: TrackResult
     structure: RopeStructure
+    body_links: tuple[np.ndarray, np.ndarray] = (np.zeros((0, 2), dtype=np.int64), np.zeros(0))
+    """((K, 2) actor-trace columns, (K,) metres): each actor trace's nearest actor traces in the prefix."""
 
     def combined_traces(self) -> tuple[LabeledTraces, RopeStructure]:
         """Rope and actor traces in one array ordered by id, and the rope structure over its columns."""
@@ -160,6 +162,7 @@ def track_rope_and_actor(
     structure = structure_from_rest(clusters.means, np.nonzero(is_rope)[0], params)
     if progress is not None:
         progress(n_prefix)
+    links = _body_links(clusters.means, np.nonzero(~is_rope)[0])
     runs = track_from_prefix(work, params.consensus_variants(), clusters.source, clusters.means,
                              temporary=StructuralEstimate(structure, clusters.n_traces, *direction_weights,
                                                           emit_temporary=True),
@@ -168,7 +171,7 @@ def track_rope_and_actor(
                              segments=structure.segments(), anchor_both_sides=True,
                              # an actor trace lost for long is found again where its prefix neighbours' distances
                              # hold (jump rope seeds 1-12: actor samples +10 %, rope seed 9 90.96 -> 100 %)
-                             body_links=_body_links(clusters.means, np.nonzero(~is_rope)[0]), progress=progress)
+                             body_links=links, progress=progress)
     source, temporary, is_temporary = runs[0]
     disputed = np.zeros(0, dtype=np.int64)
     if len(runs) > 1:
@@ -193,4 +196,60 @@ def track_rope_and_actor(
     column_in_rope[rope_columns] = np.arange(len(rope_columns))
     rope_structure = RopeStructure(ropes=tuple(column_in_rope[r] for r in structure.ropes),
                                    rest_lengths=structure.rest_lengths)
-    return SeparatedTracks(rope=results[0], actor=results[1], structure=rope_structure)
+    column_in_actor = np.full(clusters.n_traces, -1, dtype=np.int64)
+    column_in_actor[actor_columns] = np.arange(len(actor_columns))
+    return SeparatedTracks(rope=results[0], actor=results[1], structure=rope_structure,
+                           body_links=(column_in_actor[links[0]], links[1]))
+
+
+def hand_rigid_runs_to_actor(
+    rope: LabeledTraces,
+    actor: LabeledTraces,
+    body_links: tuple[np.ndarray, np.ndarray],
+    tolerance: float,
+    min_run: int,
+) -> tuple[LabeledTraces, LabeledTraces, int]:
+    """Give a lost actor trace the run of a rope trace that keeps to its body links (3.4.5).
+
+    A rope trace lost near the actor can be found again on an actor marker
+    whose own trace is lost: the ribbon's first marker hangs from the
+    wand's tip, and as the wand turns while its middle marker is hidden,
+    its trace stays behind. Where a rope trace's samples lie at the actor
+    marker's distances from all its body-link neighbours that are present
+    (at least two), each within ``tolerance`` of the distance in the prefix,
+    for ``min_run`` frames in a row while the actor trace is missing, they
+    are that marker: they move to the actor trace (``Provenance.SWAPPED``)
+    and the rope trace gets a gap there for 3.4.3 and 3.4.4. A rigid body
+    keeps those distances exactly; a rope marker hanging beside it does not
+    (ribbon rig: the wand's middle marker 0.250 m from both ends throughout,
+    the ribbon's first marker 0.12-0.15 m and 0.36-0.46 m from them).
+
+    Returns
+    -------
+    (rope traces, actor traces, number of samples moved)
+    """
+    pairs, distance = body_links
+    rope_positions, rope_provenance = rope.positions.copy(), rope.provenance.copy()
+    actor_positions, actor_provenance = actor.positions.copy(), actor.provenance.copy()
+    n_moved = 0
+    for a in np.unique(pairs[:, 0]).tolist():
+        links = np.nonzero(pairs[:, 0] == a)[0]
+        neighbours, lengths = pairs[links, 1], distance[links]
+        seen = ~np.isnan(actor_positions[:, neighbours, 0])  # (F, L)
+        # (F, R) the links' lengths from each rope sample, all within tolerance, with two links or more
+        span = np.linalg.norm(rope_positions[:, :, None] - actor_positions[:, None, neighbours], axis=-1)
+        holds = np.where(seen[:, None, :], np.abs(span - lengths) <= tolerance * lengths, True).all(axis=2)
+        holds &= (seen.sum(axis=1) >= 2)[:, None] & np.isnan(actor_positions[:, a, 0])[:, None]
+        for r in range(rope.n_markers):
+            column = np.concatenate([[False], holds[:, r], [False]])
+            starts, stops = np.nonzero(column[1:] & ~column[:-1])[0], np.nonzero(~column[1:] & column[:-1])[0]
+            for start, stop in zip(starts.tolist(), stops.tolist()):
+                if stop - start < min_run or not np.isnan(actor_positions[start:stop, a, 0]).all():
+                    continue  # short, or the actor trace took another run meanwhile
+                actor_positions[start:stop, a] = rope_positions[start:stop, r]
+                actor_provenance[start:stop, a] = Provenance.SWAPPED
+                rope_positions[start:stop, r] = np.nan
+                rope_provenance[start:stop, r] = Provenance.MISSING
+                n_moved += stop - start
+    return (rope.replace(positions=rope_positions, provenance=rope_provenance),
+            actor.replace(positions=actor_positions, provenance=actor_provenance), n_moved)

@@ -25,7 +25,7 @@ are kept).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
@@ -44,7 +44,11 @@ from nrusd.repair.unused import (
     switch_at_passes,
 )
 from nrusd.rope.structure import RopeStructure
-from nrusd.track.actor import RopeSelection, track_rope_and_actor
+from nrusd.track.actor import (
+    RopeSelection,
+    hand_rigid_runs_to_actor,
+    track_rope_and_actor,
+)
 from nrusd.track.structure import (
     infer_rope_structure,
     rest_lengths_in_motion,
@@ -90,6 +94,10 @@ class RopeParams:
         default=0.99,  # a rope does not stretch (3.4.2); the top 1 % of chords may hold a wrong label
         metadata={"help": "rest lengths the prefix gives are raised to this quantile of the tracked chords "
                           "(a rope bent between two markers at rest); 0 = the prefix's alone; user lengths are kept"})
+    rigid_tolerance: float = field(
+        default=0.03,  # a rigid body keeps its distances to marker jitter (~1 mm in 0.25 m); a rope marker beside it moves 25 %
+        metadata={"help": "3.4.5: a rope trace's run that keeps a lost actor marker's prefix distances to its body-link "
+                          "neighbours within this share is that marker's, and goes to its trace; 0 = off"})
     max_stretch_share: float = field(
         default=0.001,  # eq. 3.4: stretching is the symptom of swaps; allow one segment-frame in 1000
         metadata={"help": "... and at most this share of its segment-frames is stretched (eq. 3.4)"})
@@ -101,7 +109,7 @@ class RopeParams:
                 f"swap_method must be one of {', '.join(SWAP_METHODS)}, got {self.swap_method!r}")
         require(isinstance(self.max_rounds, int) and self.max_rounds >= 1, ParameterError,
                 f"max_rounds must be a whole number >= 1, got {self.max_rounds!r}")
-        for name in ("max_gap_share", "max_noise_share", "max_stretch_share", "rest_quantile"):
+        for name in ("max_gap_share", "max_noise_share", "max_stretch_share", "rest_quantile", "rigid_tolerance"):
             value = getattr(self, name)
             require(np.isfinite(value) and 0 <= value <= 1, ParameterError, f"{name} must be in [0, 1], got {value!r}")
 
@@ -258,13 +266,18 @@ def label_ropes(
 
 
 def _label_traces(frames, params, rope_selection, user_ropes, reverse, progress):
-    """Tracking stage: (rope TrackResult, structure over its columns, actor TrackResult or None)."""
+    """Tracking stage: (rope TrackResult, structure over its columns, actor TrackResult or None, samples handed
+    from rope to actor traces)."""
     if rope_selection is not None:
         separated = track_rope_and_actor(frames, params.track, rope_selection, reverse=reverse,
                                          direction_weights=(params.gaps.alpha, params.gaps.beta), progress=progress)
-        return separated.rope, separated.structure, separated.actor
+        rope, actor, n_handed = hand_rigid_runs_to_actor(separated.rope.traces, separated.actor.traces,
+                                                         separated.body_links, params.rigid_tolerance,
+                                                         params.unused.min_fill_run)
+        return (replace(separated.rope, traces=rope), separated.structure, replace(separated.actor, traces=actor),
+                n_handed)
     steered, structure = label_ropes(frames, params.track, user_ropes=user_ropes, reverse=reverse, progress=progress)
-    return steered, structure, None
+    return steered, structure, None, 0
 
 
 def reconstruct_ropes(
@@ -300,7 +313,7 @@ def reconstruct_ropes(
     """
     require(rope_selection is None or user_ropes is None, ParameterError,
             "give either a rope selection (actor scene) or the ropes themselves, not both")
-    tracked, structure, actor = _label_traces(frames, params, rope_selection, user_ropes, reverse, progress)
+    tracked, structure, actor, n_handed = _label_traces(frames, params, rope_selection, user_ropes, reverse, progress)
     # 3.4.5: temporary markers only carry the segmentation through noise; the rope itself
     # is then rebuilt by repairing swaps and gaps and adding unused data
     traces = _drop_fills(tracked.traces)
@@ -356,6 +369,7 @@ def reconstruct_ropes(
         "n_ropes": structure.n_ropes,
         "n_rope_markers": int(sum(len(r) for r in structure.ropes)),
         "n_actor_markers": 0 if actor is None else int(actor.traces.n_markers),
+        "handed_to_actor": n_handed,
         "swaps": n_swaps,
         "recovered_unused": n_recovered,
         **n_switched,
