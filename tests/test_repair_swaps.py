@@ -7,7 +7,7 @@ import pytest
 from nrusd.capture.model import CaptureMeta, LabeledTraces, Provenance
 from nrusd.errors import ParameterError
 from nrusd.repair.stretch import is_stretched
-from nrusd.repair.swaps import SwapParams, repair_swaps
+from nrusd.repair.swaps import SwapParams, move_ends_into_lost_middles, repair_swaps
 from nrusd.rope.structure import RopeStructure
 
 N_FRAMES = 120
@@ -209,3 +209,25 @@ def test_a_marker_does_not_hand_its_run_to_the_lost_end_next_to_it():
     tracked[50:, 3] = positions[50:, 4]
     _, report = repair_swaps(LabeledTraces.from_positions(tracked, CaptureMeta(rate=100.0)), structure)
     assert not (report.swaps[:, 1:] == [3, 4]).all(axis=1).any()
+
+
+def test_a_rope_end_found_again_on_a_lost_marker_two_along_gives_it_that_run():
+    # ribbon seed 3: the end's trace was found again on the marker two along as the ribbon folded, that
+    # marker's own trace lost; both of its rope neighbours are there, and the run lies within reach of both
+    positions, structure = _folding_rope()
+    tracked = positions.copy()
+    tracked[30:60, 2] = np.nan
+    tracked[25:30, 4] = tracked[60:65, 4] = np.nan  # the end lost, found again on marker 2, lost again
+    tracked[30:60, 4] = positions[30:60, 2]
+    traces = LabeledTraces.from_positions(tracked, CaptureMeta(rate=100.0))
+    moved, n_moved = move_ends_into_lost_middles(traces, structure)
+    assert n_moved == 30
+    np.testing.assert_array_equal(moved.positions[30:60, 2], positions[30:60, 2])
+    assert (moved.provenance[30:60, 2] == Provenance.SWAPPED).all() and np.isnan(moved.positions[30:60, 4]).all()
+    # a run that strays out of reach of marker 3 in one frame is left
+    tracked[45, 4] += [0.0, 0.1, 0.0]
+    assert move_ends_into_lost_middles(LabeledTraces.from_positions(tracked, traces.meta), structure)[1] == 0
+    # and one with marker 1 missing all along: nothing to check it by
+    tracked[45, 4] -= [0.0, 0.1, 0.0]
+    tracked[25:65, 1] = np.nan
+    assert move_ends_into_lost_middles(LabeledTraces.from_positions(tracked, traces.meta), structure)[1] == 0

@@ -469,3 +469,53 @@ def repair_swaps(
         positions, provenance, swaps, n_candidates, n_capped, messages = _brute_force(traces, structure, params)
         report = SwapReport(method, np.array(swaps, np.int64).reshape(-1, 3), n_candidates, n_capped, messages)
     return traces.replace(positions=positions, provenance=provenance), report
+
+
+def move_ends_into_lost_middles(traces: LabeledTraces, structure: RopeStructure,
+                                params: SwapParams = SwapParams()) -> tuple[LabeledTraces, int]:
+    """Give a lost marker inside a rope the run its rope's end trace holds in its place (3.4.2, a fold).
+
+    As a ribbon folds, the trace of its end can be found again on the
+    marker two or more places along, whose own trace is lost: the two sit
+    a segment from the marker between them, so nothing stretches. Where a
+    rope end's run lies, in every frame that both rope neighbours of a lost
+    marker of the same rope are present (and at least ``n_after`` frames),
+    within eq. 3.4's limits of both, it is that marker's: a marker bound on
+    both sides, where the end would have to fold exactly onto it. The run
+    moves to the lost marker's trace (``Provenance.SWAPPED``); the end gets
+    a gap for 3.4.3 and 3.4.4 (ribbon seed 3: 98.62 -> 99.99 %).
+
+    Returns
+    -------
+    (LabeledTraces, number of samples moved)
+    """
+    positions, provenance = traces.positions.copy(), traces.provenance.copy()
+    present = provenance != Provenance.MISSING
+    limit = [(1.0 + params.alpha) * np.asarray(r, float) for r in structure.rest_lengths]
+    n_moved = 0
+    for rope, rope_limit in zip(structure.ropes, limit):
+        if len(rope) < 4:
+            continue
+        for end in (rope[0], rope[-1]):
+            for place in range(1, len(rope) - 1):
+                lost = rope[place]
+                before, after = rope[place - 1], rope[place + 1]
+                if end in (before, after):
+                    continue  # the end's own neighbour: its one segment is the lost marker's too
+                both = present[:, before] & present[:, after]
+                near = (np.linalg.norm(positions[:, end] - positions[:, before], axis=-1) <= rope_limit[place - 1]) & (
+                    np.linalg.norm(positions[:, end] - positions[:, after], axis=-1) <= rope_limit[place])
+                column = np.concatenate([[False], present[:, end], [False]])
+                starts = np.nonzero(column[1:] & ~column[:-1])[0]
+                stops = np.nonzero(~column[1:] & column[:-1])[0]
+                for start, stop in zip(starts.tolist(), stops.tolist()):
+                    run = slice(start, stop)
+                    checked = both[run]
+                    if (present[run, lost].any() or checked.sum() < params.n_after
+                            or not near[run][checked].all()):
+                        continue
+                    positions[run, lost], provenance[run, lost] = positions[run, end], Provenance.SWAPPED
+                    positions[run, end], provenance[run, end] = np.nan, Provenance.MISSING
+                    present[run, lost], present[run, end] = True, False
+                    n_moved += stop - start
+    return traces.replace(positions=positions, provenance=provenance), n_moved

@@ -36,7 +36,7 @@ from nrusd.errors import ParameterError, require
 from nrusd.repair.gaps import GapParams, fill_gaps
 from nrusd.repair.stretch import is_stretched
 from nrusd.repair.swaps import METHODS as SWAP_METHODS
-from nrusd.repair.swaps import SwapParams, repair_swaps
+from nrusd.repair.swaps import SwapParams, move_ends_into_lost_middles, repair_swaps
 from nrusd.repair.unused import (
     UnusedParams,
     add_unused,
@@ -326,12 +326,13 @@ def reconstruct_ropes(
     is_disputed = np.isin(tracked.unused_source, tracked.disputed)
     unused, _ = unused_frames(tracked.unused, is_disputed)
     disputed, _ = unused_frames(tracked.unused, ~is_disputed)
-    rounds_report, n_swaps, n_recovered = [], 0, 0
+    rounds_report, n_swaps, n_recovered, n_moved_into_middles = [], 0, 0, 0
     n_switched = {"switched_at_passes": 0, "switched_at_jumps": 0}
     checks, rounds, estimate = [], 0, None
     for rounds in range(1, params.max_rounds + 1):
         before = traces.provenance.copy()
         traces, swap_report = repair_swaps(traces, structure, params.swaps, method=params.swap_method)
+        traces, n_folded = move_ends_into_lost_middles(traces, structure, params.swaps)
         switched_traces = {}
         for name, switch in (("switched_at_passes", switch_at_passes), ("switched_at_jumps", switch_at_jumps)):
             switched, unused, given_up = switch(traces, unused, structure, params.unused)
@@ -349,13 +350,15 @@ def reconstruct_ropes(
         checks = check_ropes(traces, merge_frames(unused, disputed), structure, params)
         added = n_before - unused.n_points
         n_swaps += swap_report.n_swaps
+        n_moved_into_middles += n_folded
         n_recovered += added
         for name, count in switched_traces.items():
             n_switched[name] += count
         rounds_report.append({"round": rounds, "swaps": swap_report.n_swaps, "swap_candidates": swap_report.n_candidates,
+                              "moved_into_lost_middles": n_folded,
                               "recovered_unused": added, **switched_traces, "ropes": checks,
                               "messages": list(swap_report.messages)})
-        unchanged = (swap_report.n_swaps == 0 and added == 0 and not any(switched_traces.values())
+        unchanged = (swap_report.n_swaps == 0 and n_folded == 0 and added == 0 and not any(switched_traces.values())
                      and np.array_equal(before, kept.provenance))
         if all(row["converged"] for row in checks) or unchanged or rounds == params.max_rounds:
             break
@@ -371,6 +374,7 @@ def reconstruct_ropes(
         "n_actor_markers": 0 if actor is None else int(actor.traces.n_markers),
         "handed_to_actor": n_handed,
         "swaps": n_swaps,
+        "moved_into_lost_middles": n_moved_into_middles,
         "recovered_unused": n_recovered,
         **n_switched,
         "disputed": int(disputed.n_points),
