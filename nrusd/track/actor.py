@@ -236,10 +236,14 @@ def hand_rigid_runs_to_actor(
         links = np.nonzero(pairs[:, 0] == a)[0]
         neighbours, lengths = pairs[links, 1], distance[links]
         seen = ~np.isnan(actor_positions[:, neighbours, 0])  # (F, L)
-        # (F, R) the links' lengths from each rope sample, all within tolerance, with two links or more
-        span = np.linalg.norm(rope_positions[:, :, None] - actor_positions[:, None, neighbours], axis=-1)
-        holds = np.where(seen[:, None, :], np.abs(span - lengths) <= tolerance * lengths, True).all(axis=2)
-        holds &= (seen.sum(axis=1) >= 2)[:, None] & np.isnan(actor_positions[:, a, 0])[:, None]
+        # frames the actor trace is missing in, with two links or more to check a rope sample by
+        frames = np.nonzero(np.isnan(actor_positions[:, a, 0]) & (seen.sum(axis=1) >= 2))[0]
+        if len(frames) < min_run:
+            continue
+        # (F, R): every present link's length from the rope sample within tolerance
+        span = np.linalg.norm(rope_positions[frames, :, None] - actor_positions[frames][:, None, neighbours], axis=-1)
+        holds = np.zeros((rope.n_frames, rope.n_markers), dtype=bool)
+        holds[frames] = np.where(seen[frames, None, :], np.abs(span - lengths) <= tolerance * lengths, True).all(axis=2)
         for r in range(rope.n_markers):
             column = np.concatenate([[False], holds[:, r], [False]])
             starts, stops = np.nonzero(column[1:] & ~column[:-1])[0], np.nonzero(~column[1:] & column[:-1])[0]
