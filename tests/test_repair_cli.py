@@ -1,6 +1,8 @@
 """nrusd repair on a traces layer: swaps undone, unused data added back, gaps filled; bad input exits 2."""
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 from test_repair_stretch import make_swinging_ropes
@@ -73,6 +75,30 @@ def test_repair_takes_parameters_from_flags(run_cli, traces_layer, tmp_path):
     # no unused location is that close to the previous sample: the gap was filled instead
     assert (repaired.provenance[100:110, 7] == Provenance.MIDPOINT).all()
     assert stage.GetRootLayer().customLayerData["nrusd"]["parameters"]["gaps"]["method"] == "midpoint"
+
+
+def test_repair_runs_the_rope_chains_rounds_and_loses_no_location(run_cli, tmp_path):
+    from test_repair_unused import _jumping_end_scene
+
+    # a rope end's trace jumps at frame 41 to another marker for 40 frames while its own marker goes on
+    # in the unused data: 'nrusd repair' switches back as 'nrusd rope' does, and the other marker's run
+    # is unused data again
+    traces, unused, structure, true_end = _jumping_end_scene(other_seen_before=0)
+    rope_of = structure.rope_of_trace(traces.n_markers)
+    path = write_traces_layer(tmp_path / "jumped.usda", traces, LayerProvenance(tool="test"), unused=unused,
+                              per_trace={"rope": rope_of, "orderAlongRope": np.arange(3),
+                                         "restLengthToNext": np.array([0.2, 0.2, 0.0])})
+    out = tmp_path / "repaired.usda"
+    code, stdout, err = run_cli("repair", path, "-o", out, "--max-rounds", "2")
+    assert code == 0, err
+    assert "rope 0 (3 markers) converged" in err and "1 converged" in stdout
+    stage = open_stage(out)
+    repaired, left = read_traces(stage, TRACES_PATH), read_markers(stage, UNUSED_PATH)
+    np.testing.assert_allclose(repaired.positions[:, 2], true_end, atol=1e-6)
+    np.testing.assert_allclose(left.positions, traces.positions[41:81, 2], atol=1e-6)
+    assert traces.present.sum() + unused.n_points == repaired.present.sum() + left.n_points
+    result = stage.GetRootLayer().customLayerData["nrusd"]["parameters"]
+    assert result["max_rounds"] == 2 and json.loads(result["result"])["switched_at_jumps"] == 1
 
 
 @pytest.mark.parametrize("content", [None, "", "#usda 1.0\n(\n", "not usd at all"])

@@ -227,7 +227,9 @@ def test_a_trace_switches_at_a_pass_to_its_marker_when_its_run_ends_stretching_t
     np.testing.assert_array_equal(switched.positions[40:, 2], true_end[40:])
     assert (switched.provenance[40:, 2] == Provenance.RECOVERED_UNUSED).all()
     assert given_up[40:55, 2].all() and given_up.sum() == 15  # the passing marker's run is unused data again
-    assert left.n_points == 45 and np.allclose(left.positions[:, 0], -0.01 * np.arange(15, 60) + 0.04)
+    left_end = left.frame_of_point() >= 55
+    assert left.n_points == 60 and np.allclose(left.positions[left_end, 0], -0.01 * np.arange(15, 60) + 0.04)
+    np.testing.assert_array_equal(left.positions[~left_end], traces.positions[40:55, 2])
     np.testing.assert_array_equal(switched.positions[:40], traces.positions[:40])
 
 
@@ -271,7 +273,8 @@ def test_a_trace_that_jumps_to_another_marker_keeps_the_side_its_unused_data_car
     np.testing.assert_array_equal(switched.positions[:, 2], true_end)
     assert (switched.provenance[41:, 2] == Provenance.RECOVERED_UNUSED).all()
     assert given_up[41:81, 2].all() and given_up.sum() == 40  # the other marker's run is unused data again
-    assert left.n_points == 0
+    np.testing.assert_array_equal(left.positions, traces.positions[41:81, 2])
+    np.testing.assert_array_equal(left.frame_of_point(), np.arange(41, 81))
     np.testing.assert_array_equal(switched.positions[:, :2], traces.positions[:, :2])
 
 
@@ -303,7 +306,8 @@ def test_a_jump_gives_up_only_the_run_up_to_the_next_jump():
     points = {f: [true_end[f]] for f in range(41, 81)}
     switched, left, given_up = switch_at_jumps(traces, cloud(traces.n_frames, points, traces.meta), structure)
     np.testing.assert_array_equal(switched.positions[:, 2], true_end)
-    assert given_up[41:81, 2].all() and given_up.sum() == 40 and left.n_points == 0
+    assert given_up[41:81, 2].all() and given_up.sum() == 40
+    np.testing.assert_array_equal(left.positions, traces.positions[41:81, 2])
 
 
 def test_a_continuation_goes_on_through_a_whip_where_only_one_location_is_near():

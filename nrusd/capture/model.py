@@ -169,6 +169,20 @@ class UnlabeledFrames:
             labels=None if self.labels is None else self.labels[lo:hi],
         )
 
+    def merged(self, other: UnlabeledFrames) -> UnlabeledFrames:
+        """The locations of this capture and ``other`` (same frames) together, frame by frame, this one's first.
+
+        Labels survive only where both captures carry them.
+        """
+        if other.n_points == 0:
+            return self
+        frame = np.concatenate([self.frame_of_point(), other.frame_of_point()])
+        order = np.argsort(frame, kind="stable")
+        labels = None if self.labels is None or other.labels is None else np.concatenate([self.labels, other.labels])[order]
+        counts = np.bincount(frame, minlength=self.n_frames)
+        return UnlabeledFrames(np.concatenate([self.positions, other.positions])[order],
+                               np.concatenate([[0], np.cumsum(counts)]), self.meta, labels=labels)
+
     @classmethod
     def from_frames(cls, frames: list[np.ndarray], meta: CaptureMeta) -> UnlabeledFrames:
         """Build from a list of ``(n_i, 3)`` arrays, one per frame."""

@@ -50,8 +50,8 @@ def _scalar_type(annotation) -> type | None:
 
 
 def add_parameter_args(parser: argparse.ArgumentParser, params_class: type, title: str | None = None,
-                       prefix: str = "") -> None:
-    """One ``--field-name`` flag per scalar field of a frozen parameter dataclass.
+                       prefix: str = "", only: tuple[str, ...] | None = None) -> None:
+    """One ``--field-name`` flag per scalar field of a frozen parameter dataclass (or per field in ``only``).
 
     Flags default to None so that only what the user gives overrides the
     dataclass default or the ``--params`` file; the help shows the default.
@@ -61,6 +61,8 @@ def add_parameter_args(parser: argparse.ArgumentParser, params_class: type, titl
     group = parser.add_argument_group(title or f"{params_class.__name__} parameters")
     hints = typing.get_type_hints(params_class)
     for item in dataclasses.fields(params_class):
+        if only is not None and item.name not in only:
+            continue
         kind = _scalar_type(hints.get(item.name))
         name = prefix + item.name
         default = item.default if item.default is not dataclasses.MISSING else None

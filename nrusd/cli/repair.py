@@ -5,32 +5,43 @@ import argparse
 import sys
 from pathlib import Path
 
-HELP = "repair rope traces: undo swaps (3.4.2), add unused data back (3.4.4), fill gaps (3.4.3)"
-DESCRIPTION = """Repair the rope traces of /Capture/Traces in one pass:
+HELP = "repair rope traces: undo swaps (3.4.2), add unused data back (3.4.4), fill gaps (3.4.3), in rounds"
+DESCRIPTION = """Repair the rope traces of /Capture/Traces in rounds, as 'nrusd rope' does after tracking:
   1. swaps (3.4.2): exchanges that show up as stretched segments (eq. 3.4) are
      undone, case-based (--swap-method case) or by brute force over permutations
-     (--swap-method brute, capped by --swap-max-permutations);
-  2. unused data (3.4.4, eq. 3.9): locations in /Capture/Unused that fit a gap's
+     (--swap-method brute, capped by --swap-max-permutations); a rope end's run
+     that lies on a lost middle marker of its rope moves there;
+  2. switches: a trace that went on with the marker it passed, or jumped to
+     another marker, takes back its own marker from /Capture/Unused where that
+     carries it on (the samples it gives up are unused data again);
+  3. unused data (3.4.4, eq. 3.9): locations in /Capture/Unused that fit a gap's
      ends without stretching the rope, where the trace's velocity carries it
      (--unused-max-prediction-error), are added back, until none fit;
-  3. gaps (3.4.3): gaps under --gap-small-gap frames are interpolated linearly,
+  4. gaps (3.4.3): gaps under --gap-small-gap frames are interpolated linearly,
      longer ones from neighbouring markers on the same rope (--gap-method
      constrained, the default, or the dissertation's recursive midpoint
      displacement, --gap-method midpoint); gaps at the ends of a trace are
-     extrapolated.
+     extrapolated;
+  5. a check per rope of synthesized samples, nearby unused locations and
+     stretching; rounds repeat until every rope converges, a round changes
+     nothing, or --max-rounds. Convergence per rope is printed on stderr.
 The rope structure comes from the layer's nrusd:trace:rope and
 nrusd:trace:orderAlongRope arrays ('nrusd track' writes them); rest lengths
 from nrusd:trace:restLengthToNext, else the median segment lengths. The output
 sublayers the input and holds the repaired /Capture/Traces (every sample's
 provenance: measured, swapped, recovered-unused, linear, midpoint,
 extrapolated) and /Capture/Unused with what is still unused.
-Parameter files (--params, .toml or .json) take sections [swaps], [gaps], [unused].
+Parameter files (--params, .toml or .json) take sections [rope] (the rounds),
+[swaps], [gaps], [unused].
 
 examples:
   nrusd repair ropes_traces.usd -o ropes_repaired.usd
   nrusd repair ropes_traces.usd -o r.usd --swap-method brute --swap-alpha 0.1
-  nrusd repair ropes_traces.usd -o r.usd --gap-method midpoint --params repair.toml
+  nrusd repair ropes_traces.usd -o r.usd --gap-method midpoint --max-rounds 5 --params repair.toml
 """
+
+# the fields of RopeParams that steer the repair rounds (the others steer tracking)
+ROUND_FIELDS = ("swap_method", "max_rounds", "max_gap_share", "max_noise_share", "max_stretch_share")
 
 
 # the repair option group, shared with 'nrusd rope': (params attribute and --params section, flag prefix, help title)
@@ -68,52 +79,74 @@ def repair_params_from_args(args: argparse.Namespace) -> dict:
             for name, prefix, _ in REPAIR_STAGES}
 
 
+def report_convergence(tool: str, rows: list[dict], rounds: int) -> None:
+    """One stderr line per rope: converged or not after ``rounds``, with its shares (rows of ``check_ropes``)."""
+    for row in rows:
+        state = "converged" if row["converged"] else "NOT converged"
+        sys.stderr.write(f"nrusd {tool}: rope {row['rope']} ({row['n_markers']} markers) {state} after "
+                         f"{rounds} round(s): synthesized {row['gap_share']:.1%}, "
+                         f"stretched {row['stretch_share']:.2%}, nearby unused {row['noise_share']:.2%}\n")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from nrusd.cli.common import add_output_arg, add_params_file_arg
+    from nrusd.cli.common import add_output_arg, add_parameter_args, add_params_file_arg
+    from nrusd.track.pipeline import RopeParams
 
     parser.add_argument("input", type=Path, help="traces layer (/Capture/Traces with rope structure)")
     add_output_arg(parser, "repaired traces layer")
-    parser.add_argument("--swap-method", choices=["case", "brute"], default="case",
-                        help="3.4.2 swap search: case-based (default) or brute force")
+    add_parameter_args(parser, RopeParams, "rounds (3.4)", only=ROUND_FIELDS)
     add_repair_args(parser)
     add_params_file_arg(parser)
 
 
 def run(args: argparse.Namespace) -> int:
-    from nrusd.repair.gaps import fill_gaps
-    from nrusd.repair.swaps import repair_swaps
-    from nrusd.repair.unused import add_unused
-    from nrusd.rope.structure import structure_from_per_trace, structure_to_per_trace
+    import dataclasses
+
+    import numpy as np
+
     from nrusd.capture.model import Provenance
-    from nrusd.usd import (LayerProvenance, TRACES_PATH, UNUSED_PATH, check_output_path, open_stage,
-                           read_markers, read_per_trace, read_traces, write_traces_layer)
+    from nrusd.cli.common import parameters_from_args
+    from nrusd.rope.structure import structure_from_per_trace, structure_to_per_trace
+    from nrusd.track.pipeline import RopeParams, repair_ropes
+    from nrusd.usd import (
+        TRACES_PATH,
+        UNUSED_PATH,
+        LayerProvenance,
+        check_output_path,
+        open_stage,
+        read_markers,
+        read_per_trace,
+        read_traces,
+        write_traces_layer,
+    )
 
     check_output_path(args.output)
-    params = repair_params_from_args(args)
+    nested = repair_params_from_args(args)
+    params = dataclasses.replace(parameters_from_args(RopeParams, args, section="rope"), **nested)
     stage = open_stage(args.input)
     traces = read_traces(stage, TRACES_PATH)
     structure = structure_from_per_trace(read_per_trace(stage, TRACES_PATH), traces.positions)
     unused = read_markers(stage, UNUSED_PATH, traces.meta) if stage.GetPrimAtPath(UNUSED_PATH) else None
 
-    repaired, report = repair_swaps(traces, structure, params["swaps"], method=args.swap_method)
-    repaired, remaining = add_unused(repaired, unused, structure, params["unused"])
-    repaired = fill_gaps(repaired, structure, params["gaps"])
-
+    repaired = repair_ropes(traces, unused, structure, params)
+    report = repaired.report
     provenance = LayerProvenance(
         tool="repair",
-        parameters={**params, "swap_method": args.swap_method,
-                    "result": {"swaps": report.n_swaps, "swap_candidates": report.n_candidates}},
+        parameters={**nested, **{name: getattr(params, name) for name in ROUND_FIELDS},
+                    "result": {key: report[key] for key in ("rounds", "converged", "swaps", "moved_into_lost_middles",
+                                                            "switched_at_passes", "switched_at_jumps",
+                                                            "recovered_unused", "unused_left")}},
         inputs=(str(args.input),),
     )
-    write_traces_layer(args.output, repaired, provenance, sublayers=(str(args.input),), unused=remaining,
-                       per_trace=structure_to_per_trace(structure, repaired.n_markers))
-    for message in report.messages:
+    write_traces_layer(args.output, repaired.traces, provenance, sublayers=(str(args.input),), unused=repaired.unused,
+                       per_trace=structure_to_per_trace(structure, repaired.traces.n_markers))
+    for message in dict.fromkeys(m for row in report["per_round"] for m in row["messages"]):
         sys.stderr.write(f"nrusd repair: {message}\n")
-    codes = repaired.provenance
-    n_recovered = int((codes == Provenance.RECOVERED_UNUSED).sum())
-    n_filled = int(sum((codes == code).sum() for code in (Provenance.LINEAR, Provenance.MIDPOINT, Provenance.EXTRAPOLATED)))
+    report_convergence("repair", report["per_round"][-1]["ropes"], report["rounds"])
+    codes = repaired.traces.provenance
+    n_filled = int(np.isin(codes, (Provenance.LINEAR, Provenance.MIDPOINT, Provenance.EXTRAPOLATED)).sum())
     n_missing = int((codes == Provenance.MISSING).sum())
-    print(f"nrusd repair: {structure.n_ropes} rope(s), {report.n_swaps} swap(s) undone, "
-          f"{n_recovered} unused location(s) added back, {n_filled} sample(s) filled, {n_missing} still missing "
-          f"-> {args.output}")
+    print(f"nrusd repair: {structure.n_ropes} rope(s), {int(repaired.converged.sum())} converged, "
+          f"{report['swaps']} swap(s) undone, {report['recovered_unused']} unused location(s) added back, "
+          f"{n_filled} sample(s) filled, {n_missing} still missing -> {args.output}")
     return 0

@@ -4,7 +4,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import sys
 from pathlib import Path
 
 HELP = "raw markers to repaired rope traces and Catmull-Rom rope curves (the whole ch. 3 chain)"
@@ -111,6 +110,7 @@ def write_rope_reconstruction(path: Path, input_path: Path, reconstruction, prov
 
 def run(args: argparse.Namespace) -> int:
     from nrusd.cli.common import progress_bar
+    from nrusd.cli.repair import report_convergence
     from nrusd.cli.track import read_input_markers, rope_selection_from_args
     from nrusd.errors import ParameterError, require
     from nrusd.track.pipeline import reconstruct_ropes
@@ -139,11 +139,7 @@ def run(args: argparse.Namespace) -> int:
         inputs=(str(args.input),) + ((str(args.ropes),) if args.ropes else ()),
     )
     write_rope_reconstruction(args.output, args.input, reconstruction, provenance, args.rope_width)
-    for row in summary["ropes"]:
-        state = "converged" if row["converged"] else "NOT converged"
-        sys.stderr.write(f"nrusd rope: rope {row['rope']} ({row['n_markers']} markers) {state} after "
-                         f"{report['rounds']} round(s): synthesized {row['gap_share']:.1%}, "
-                         f"stretched {row['stretch_share']:.2%}, nearby unused {row['noise_share']:.2%}\n")
+    report_convergence("rope", summary["ropes"], report["rounds"])
     n_converged = int(sum(report["converged"]))
     print(f"nrusd rope: {reconstruction.structure.n_ropes} rope(s), {n_converged} converged, "
           f"{report['swaps']} swap(s) undone, {report['recovered_unused']} unused location(s) added back -> {args.output}")

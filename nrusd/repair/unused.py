@@ -316,6 +316,8 @@ class _Switcher:
         self.provenance = traces.provenance.copy()
         self.present = self.provenance != Provenance.MISSING
         self.given_up = np.zeros(traces.provenance.shape, dtype=bool)
+        self.given_up_frames: list[np.ndarray] = []  # frames and locations of the samples given up, in order
+        self.given_up_positions: list[np.ndarray] = []
         self.available = np.ones(unused.n_points, dtype=bool)
         self.on_rope = structure.rope_of_trace(traces.n_markers) >= 0
         self._pairs, self._limit = pairs, (1.0 + params.alpha) * rest
@@ -392,7 +394,10 @@ class _Switcher:
         free = ~self.present[rows, col] | np.isin(rows, give_up)
         if not free.all():
             rows, chain = rows[:np.argmin(free)], chain[:np.argmin(free)]
+        give_up = give_up[self.present[give_up, col]]
         self.given_up[give_up, col] = True
+        self.given_up_frames.append(give_up)
+        self.given_up_positions.append(self.positions[give_up, col])
         self.positions[give_up, col] = np.nan
         self.provenance[give_up, col] = Provenance.MISSING
         self.present[give_up, col] = False
@@ -407,8 +412,15 @@ class _Switcher:
             values[rows, a], values[rows, b] = values[rows, b].copy(), values[rows, a].copy()
 
     def result(self) -> tuple[LabeledTraces, UnlabeledFrames, np.ndarray]:
-        return (self.traces.replace(positions=self.positions, provenance=self.provenance),
-                _subset(self.unused, self.available), self.given_up)
+        """The traces, the unused locations not taken with the samples given up, and the (F, M) given-up mask."""
+        left = _subset(self.unused, self.available)
+        if self.given_up_frames:
+            frame = np.concatenate(self.given_up_frames)
+            order = np.argsort(frame, kind="stable")
+            counts = np.bincount(frame, minlength=self.unused.n_frames)
+            left = left.merged(UnlabeledFrames(np.concatenate(self.given_up_positions)[order],
+                                               np.concatenate([[0], np.cumsum(counts)]), self.unused.meta))
+        return self.traces.replace(positions=self.positions, provenance=self.provenance), left, self.given_up
 
 
 def _switcher(traces: LabeledTraces, unused: UnlabeledFrames | None, structure: RopeStructure,
@@ -506,7 +518,8 @@ def switch_at_passes(
     -------
     (LabeledTraces, UnlabeledFrames or None, (F, M) bool)
         The traces (new samples ``RECOVERED_UNUSED``), the locations still
-        unused, and the samples the traces gave up (unused data again).
+        unused with the samples the traces gave up (unused data again), and
+        where those samples were.
     """
     switcher = _switcher(traces, unused, structure, params)
     if switcher is None:

@@ -146,18 +146,6 @@ class RopeReconstruction:
     report: dict
 
 
-def merge_frames(a: UnlabeledFrames, b: UnlabeledFrames) -> UnlabeledFrames:
-    """The locations of two captures of the same frames together, frame by frame (``a``'s first)."""
-    if b.n_points == 0:
-        return a
-    frame = np.concatenate([a.frame_of_point(), b.frame_of_point()])
-    order = np.argsort(frame, kind="stable")
-    labels = None if a.labels is None or b.labels is None else np.concatenate([a.labels, b.labels])[order]
-    counts = np.bincount(frame, minlength=a.n_frames)
-    return UnlabeledFrames(np.concatenate([a.positions, b.positions])[order], np.concatenate([[0], np.cumsum(counts)]),
-                           a.meta, labels=labels)
-
-
 def _drop_fills(traces: LabeledTraces) -> LabeledTraces:
     """The traces with only measured and recovered samples; synthesized ones become gaps again."""
     keep = np.isin(traces.provenance, KEPT_CODES)
@@ -280,6 +268,103 @@ def _label_traces(frames, params, rope_selection, user_ropes, reverse, progress)
     return steered, structure, None, 0
 
 
+@dataclass(frozen=True)
+class RopeRepair:
+    """Result of :func:`repair_ropes`: the repaired traces, what is still unused, and the rounds' figures."""
+
+    traces: LabeledTraces
+    unused: UnlabeledFrames
+    rounds: int
+    converged: np.ndarray  # (R,) bool
+    report: dict
+
+
+def repair_ropes(
+    traces: LabeledTraces,
+    unused: UnlabeledFrames | None,
+    structure: RopeStructure,
+    params: RopeParams = RopeParams(),
+    *,
+    held_back: UnlabeledFrames | None = None,
+) -> RopeRepair:
+    """Rounds of repair until the ropes converge (3.4, Fig. 3.2's loop; items 4-7 of issue 3).
+
+    Each round: swaps (3.4.2) and rope ends moved into lost middles, switches
+    at passes and jumps to the unused data, unused data added back (3.4.4),
+    gaps filled (3.4.3), then :func:`check_ropes`. It stops when every rope
+    converges, when a round changes nothing, or after ``params.max_rounds``;
+    each new round starts from the measured and recovered samples again.
+
+    Parameters
+    ----------
+    traces : LabeledTraces
+        (F, M) traces; synthesized samples are dropped first.
+    unused : UnlabeledFrames or None
+        Locations in no trace, offered to the traces.
+    structure : RopeStructure
+    params : RopeParams
+        Its ``track`` part only sets the radius of the noise check.
+    held_back : UnlabeledFrames, optional
+        Locations not offered (the consensus trackers' disputed ones) but
+        counted in the noise check and kept in the result's unused data.
+
+    Returns
+    -------
+    RopeRepair
+    """
+    traces = _drop_fills(traces)
+    nothing = UnlabeledFrames(np.zeros((0, 3)), np.zeros(traces.n_frames + 1, dtype=np.int64), traces.meta)
+    unused = nothing if unused is None else unused
+    held_back = nothing if held_back is None else held_back
+    rounds_report, n_swaps, n_recovered, n_moved_into_middles = [], 0, 0, 0
+    n_switched = {"switched_at_passes": 0, "switched_at_jumps": 0}
+    checks, rounds, estimate = [], 0, None
+    for rounds in range(1, params.max_rounds + 1):
+        before = traces.provenance.copy()
+        traces, swap_report = repair_swaps(traces, structure, params.swaps, method=params.swap_method)
+        traces, n_folded = move_ends_into_lost_middles(traces, structure, params.swaps)
+        switched_traces = {}
+        for name, switch in (("switched_at_passes", switch_at_passes), ("switched_at_jumps", switch_at_jumps)):
+            switched, unused, _ = switch(traces, unused, structure, params.unused)  # given-up samples are unused again
+            same = (switched.positions == traces.positions) | (np.isnan(switched.positions) & np.isnan(traces.positions))
+            switched_traces[name] = int((~same.all(axis=(0, 2))).sum())  # traces changed
+            traces = switched
+        n_before = unused.n_points
+        traces, unused = add_unused(traces, unused, structure, params.unused, estimate=estimate)
+        kept = traces
+        traces = fill_gaps(traces, structure, params.gaps)
+        checks = check_ropes(traces, unused.merged(held_back), structure, params)
+        added = n_before - unused.n_points
+        n_swaps += swap_report.n_swaps
+        n_moved_into_middles += n_folded
+        n_recovered += added
+        for name, count in switched_traces.items():
+            n_switched[name] += count
+        rounds_report.append({"round": rounds, "swaps": swap_report.n_swaps, "swap_candidates": swap_report.n_candidates,
+                              "moved_into_lost_middles": n_folded,
+                              "recovered_unused": added, **switched_traces, "ropes": checks,
+                              "messages": list(swap_report.messages)})
+        unchanged = (swap_report.n_swaps == 0 and n_folded == 0 and added == 0 and not any(switched_traces.values())
+                     and np.array_equal(before, kept.provenance))
+        if all(row["converged"] for row in checks) or unchanged or rounds == params.max_rounds:
+            break
+        estimate = traces.positions
+        traces = _drop_fills(traces)
+    unused = unused.merged(held_back)
+    converged = np.array([row["converged"] for row in checks], dtype=bool)
+    report = {
+        "rounds": rounds,
+        "swaps": n_swaps,
+        "moved_into_lost_middles": n_moved_into_middles,
+        "recovered_unused": n_recovered,
+        **n_switched,
+        "unused_left": int(unused.n_points),
+        "converged": converged.tolist(),
+        "per_round": rounds_report,
+    }
+    return RopeRepair(traces=traces, unused=unused, rounds=rounds, converged=converged, report=report)
+
+
 def reconstruct_ropes(
     frames: UnlabeledFrames,
     params: RopeParams = RopeParams(),
@@ -326,65 +411,19 @@ def reconstruct_ropes(
     is_disputed = np.isin(tracked.unused_source, tracked.disputed)
     unused, _ = unused_frames(tracked.unused, is_disputed)
     disputed, _ = unused_frames(tracked.unused, ~is_disputed)
-    rounds_report, n_swaps, n_recovered, n_moved_into_middles = [], 0, 0, 0
-    n_switched = {"switched_at_passes": 0, "switched_at_jumps": 0}
-    checks, rounds, estimate = [], 0, None
-    for rounds in range(1, params.max_rounds + 1):
-        before = traces.provenance.copy()
-        traces, swap_report = repair_swaps(traces, structure, params.swaps, method=params.swap_method)
-        traces, n_folded = move_ends_into_lost_middles(traces, structure, params.swaps)
-        switched_traces = {}
-        for name, switch in (("switched_at_passes", switch_at_passes), ("switched_at_jumps", switch_at_jumps)):
-            switched, unused, given_up = switch(traces, unused, structure, params.unused)
-            if given_up.any():  # the samples given up are unused data again
-                unused = merge_frames(unused, unused_frames(frames, ~np.isin(np.arange(frames.n_points),
-                                                                              match_source(traces, frames)[given_up]))[0])
-            same = (switched.positions == traces.positions) | (np.isnan(switched.positions) & np.isnan(traces.positions))
-            switched_traces[name] = int((~same.all(axis=(0, 2))).sum())  # traces changed
-            traces = switched
-        n_before = unused.n_points
-        traces, remaining = add_unused(traces, unused, structure, params.unused, estimate=estimate)
-        unused = remaining if remaining is not None else unused
-        kept = traces
-        traces = fill_gaps(traces, structure, params.gaps)
-        checks = check_ropes(traces, merge_frames(unused, disputed), structure, params)
-        added = n_before - unused.n_points
-        n_swaps += swap_report.n_swaps
-        n_moved_into_middles += n_folded
-        n_recovered += added
-        for name, count in switched_traces.items():
-            n_switched[name] += count
-        rounds_report.append({"round": rounds, "swaps": swap_report.n_swaps, "swap_candidates": swap_report.n_candidates,
-                              "moved_into_lost_middles": n_folded,
-                              "recovered_unused": added, **switched_traces, "ropes": checks,
-                              "messages": list(swap_report.messages)})
-        unchanged = (swap_report.n_swaps == 0 and n_folded == 0 and added == 0 and not any(switched_traces.values())
-                     and np.array_equal(before, kept.provenance))
-        if all(row["converged"] for row in checks) or unchanged or rounds == params.max_rounds:
-            break
-        estimate = traces.positions
-        traces = _drop_fills(traces)
-    unused = merge_frames(unused, disputed)
-    converged = np.array([row["converged"] for row in checks], dtype=bool)
+    repaired = repair_ropes(traces, unused, structure, params, held_back=disputed)
     report = {
-        "rounds": rounds,
         "reverse": bool(reverse),
         "n_ropes": structure.n_ropes,
         "n_rope_markers": int(sum(len(r) for r in structure.ropes)),
         "n_actor_markers": 0 if actor is None else int(actor.traces.n_markers),
         "handed_to_actor": n_handed,
-        "swaps": n_swaps,
-        "moved_into_lost_middles": n_moved_into_middles,
-        "recovered_unused": n_recovered,
-        **n_switched,
         "disputed": int(disputed.n_points),
-        "unused_left": int(unused.n_points),
-        "converged": converged.tolist(),
-        "per_round": rounds_report,
+        **repaired.report,
     }
     if frames.labels is not None:
-        report["labeling"] = score_labeling(match_source(traces, frames), frames.labels).as_dict()
+        report["labeling"] = score_labeling(match_source(repaired.traces, frames), frames.labels).as_dict()
         report["labeling_tracker"] = score_labeling(tracked.source, frames.labels).as_dict()
-    return RopeReconstruction(traces=traces, unused=unused, structure=structure,
-                              actor_traces=None if actor is None else actor.traces, rounds=rounds,
-                              converged=converged, report=report)
+    return RopeReconstruction(traces=repaired.traces, unused=repaired.unused, structure=structure,
+                              actor_traces=None if actor is None else actor.traces, rounds=repaired.rounds,
+                              converged=repaired.converged, report=report)
