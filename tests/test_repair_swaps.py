@@ -200,6 +200,23 @@ def test_a_marker_inside_a_folding_rope_hands_its_own_rope_ends_run_back():
     np.testing.assert_array_equal(repaired.positions[:48], tracked[:48])
 
 
+def test_a_marker_does_not_hand_its_run_to_an_end_that_is_only_hidden():
+    # dangling-ropes seed 98: the top end's trace flickers, marker 3's trace goes astray for two frames,
+    # stretching marker 2's segment to it, and is lost with marker 4's; marker 2 lies a segment from marker
+    # 1, so it would fit the end's place, but the end is found again within n_after frames: it is not
+    # lost, and marker 2's trace keeps its run (before, the exchange handed it the end's marker)
+    positions, structure = _folding_rope()
+    tracked = positions[:, [0, 1, 2, 3, 3]].copy()
+    tracked[:, 4] -= [0.0, 0.2, 0.0]  # hanging straight throughout
+    tracked[50:52, 3] += [0.15, 0.0, 0.0]
+    tracked[52:, 3:] = np.nan
+    for lost in (slice(49, 52), slice(55, 57), slice(63, 64)):
+        tracked[lost, 0] = np.nan
+    repaired, report = repair_swaps(LabeledTraces.from_positions(tracked, CaptureMeta(rate=100.0)), structure)
+    assert report.n_swaps == 0
+    np.testing.assert_array_equal(repaired.positions, tracked)
+
+
 def test_a_marker_does_not_hand_its_run_to_the_lost_end_next_to_it():
     # marker 3's trace holds the folded end's location and the end's trace is lost: the end's one segment
     # is marker 3's own, so nothing could check the move

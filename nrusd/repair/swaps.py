@@ -342,10 +342,15 @@ class _CaseRepair:
         the stretch (rules (1) and (2) of 3.4.2 with the lost trace's segment in place of its stretched one).
 
         A rope end may hand its run to any rope's lost end, a trace inside a
-        rope only to its own rope's, and neither to the end next to it."""
+        rope only to its own rope's, and neither to the end next to it. An
+        end its tracker finds again within ``n_after`` frames is not lost but
+        hidden (dangling-ropes seed 98: the end flickered while a middle
+        trace's neighbour went astray; moving that trace's run into it handed
+        it the end's marker, 99.90 -> 99.50 %)."""
         alpha = self.params.alpha
         sample = self.positions[frame]
-        lost = self.columns[np.isnan(sample[self.columns, 0]) & self.is_end[self.columns]]
+        found_soon = (~np.isnan(self.positions[frame + 1:frame + 1 + self.params.n_after, :, 0])).any(axis=0)
+        lost = self.columns[np.isnan(sample[self.columns, 0]) & self.is_end[self.columns] & ~found_soon[self.columns]]
         if not self.is_end[x]:
             lost = lost[self.rope_of[lost] == self.rope_of[x]]
         for partner in lost.tolist():
