@@ -97,3 +97,24 @@ def test_rope_bad_inputs_give_one_line_and_no_output(tmp_path, run_cli):
         lines = err.strip().splitlines()
         assert code == 2 and len(lines) == 1 and message in lines[0], (args, err)
         assert not out.exists()
+
+
+def test_track_then_repair_is_the_rope_chain(tmp_path, run_cli):
+    from nrusd.capture.rigs import make_scene
+
+    # 'nrusd track' keeps the rest lengths and the disputed locations the chain holds back, so running
+    # the stages one by one gives what 'nrusd rope' gives
+    frames = make_scene("dangling-ropes", seed=1, duration=3.0).frames
+    source = tmp_path / "markers.usdc"
+    write_markers_layer(source, frames, LayerProvenance(tool="test"))
+    outputs = {name: tmp_path / f"{name}.usdc" for name in ("traces", "repaired", "rope")}
+    for args in (("track", source, "-o", outputs["traces"]), ("repair", outputs["traces"], "-o", outputs["repaired"]),
+                 ("rope", source, "-o", outputs["rope"])):
+        code, _, stderr = run_cli(*args, "-q") if args[0] != "repair" else run_cli(*args)
+        assert code == 0, stderr
+    staged, chained = (read_traces(open_stage(outputs[name]), TRACES_PATH) for name in ("repaired", "rope"))
+    assert read_markers(open_stage(outputs["traces"]), "/Capture/Disputed").n_points > 0
+    np.testing.assert_array_equal(staged.provenance, chained.provenance)
+    np.testing.assert_allclose(staged.positions, chained.positions, atol=1e-5)
+    assert (read_markers(open_stage(outputs["repaired"]), UNUSED_PATH).n_points
+            == read_markers(open_stage(outputs["rope"]), UNUSED_PATH).n_points)

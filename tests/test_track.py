@@ -29,6 +29,7 @@ from nrusd.track import (
     track_markers,
     track_rope_and_actor,
 )
+from nrusd.track.actor import combined_traces
 from nrusd.track.forward_difference import predict_series
 from nrusd.track.structure import (
     order_along_rope,
@@ -280,7 +281,7 @@ def test_actor_markers_come_out_as_their_own_traces_and_ropes_get_temporary_mark
     assert set(separated.rope.disputed) <= set(separated.rope.unused_source)  # consensus: contested ones stay unused
     for part in (separated.rope, separated.actor):
         assert score_labeling(part.source, frames.labels).accuracy >= 0.99
-    combined, structure = separated.combined_traces()
+    combined, structure = combined_traces(separated.rope.traces, separated.actor.traces, separated.structure)
     assert combined.n_markers == truth.n_markers and structure.n_ropes == len(ropes)
 
 

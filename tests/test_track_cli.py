@@ -8,6 +8,7 @@ import pytest
 
 from nrusd.capture.model import Provenance
 from nrusd.usd import (
+    DISPUTED_PATH,
     TRACES_PATH,
     UNUSED_PATH,
     LayerProvenance,
@@ -46,8 +47,8 @@ def test_track_writes_a_checked_layer_over_its_input(tmp_path, run_cli):
     stage = open_stage(out)
     assert [p.endswith("markers.usdc") for p in stage.GetRootLayer().subLayerPaths] == [True]
     traces = read_traces(stage, TRACES_PATH)
-    unused = read_markers(stage, UNUSED_PATH)
-    assert int((traces.provenance == Provenance.MEASURED).sum()) + unused.n_points == frames.n_points
+    unused, disputed = read_markers(stage, UNUSED_PATH), read_markers(stage, DISPUTED_PATH)
+    assert int((traces.provenance == Provenance.MEASURED).sum()) + unused.n_points + disputed.n_points == frames.n_points
     composed = read_markers(stage, "/Capture/Markers")  # the input composes underneath
     assert composed.n_points == frames.n_points
     per_trace = read_per_trace(stage, TRACES_PATH)
@@ -135,5 +136,5 @@ def test_track_with_adaptive_order_and_conflict_assignment_records_them(tmp_path
     recorded = stage.GetRootLayer().customLayerData["nrusd"]["parameters"]["track"]
     assert recorded["adaptive_order"] is True and recorded["assignment"] == "conflicts"
     traces = read_traces(stage, TRACES_PATH)
-    unused = read_markers(stage, UNUSED_PATH)
-    assert int((traces.provenance == Provenance.MEASURED).sum()) + unused.n_points == frames.n_points
+    left = read_markers(stage, UNUSED_PATH).n_points + read_markers(stage, DISPUTED_PATH).n_points
+    assert int((traces.provenance == Provenance.MEASURED).sum()) + left == frames.n_points

@@ -109,7 +109,8 @@ def parameters_from_args(params_class: type, args: argparse.Namespace, section: 
     if section is not None and isinstance(file_values.get(section), dict):
         file_values = file_values[section]
     names = {item.name for item in dataclasses.fields(params_class)}
-    values = {key: value for key, value in file_values.items() if key in names}
+    values = {key: value for key, value in file_values.items()
+              if key in names and not isinstance(value, dict)}  # a [section] is another class's
     for name in names:
         given = getattr(args, prefix + name, None)
         if given is not None:

@@ -30,7 +30,10 @@ nrusd:trace:orderAlongRope arrays ('nrusd track' writes them); rest lengths
 from nrusd:trace:restLengthToNext, else the median segment lengths. The output
 sublayers the input and holds the repaired /Capture/Traces (every sample's
 provenance: measured, swapped, recovered-unused, linear, midpoint,
-extrapolated) and /Capture/Unused with what is still unused.
+extrapolated) and /Capture/Unused with what is still unused. Locations in
+/Capture/Disputed ('nrusd track' puts there those its consensus trackers
+contradicted each other on) are not added back, only counted as noise near
+the ropes, and end up in /Capture/Unused.
 Parameter files (--params, .toml or .json) take sections [rope] (the rounds),
 [swaps], [gaps], [unused].
 
@@ -109,6 +112,7 @@ def run(args: argparse.Namespace) -> int:
     from nrusd.rope.structure import structure_from_per_trace, structure_to_per_trace
     from nrusd.track.pipeline import RopeParams, repair_ropes
     from nrusd.usd import (
+        DISPUTED_PATH,
         TRACES_PATH,
         UNUSED_PATH,
         LayerProvenance,
@@ -126,9 +130,10 @@ def run(args: argparse.Namespace) -> int:
     stage = open_stage(args.input)
     traces = read_traces(stage, TRACES_PATH)
     structure = structure_from_per_trace(read_per_trace(stage, TRACES_PATH), traces.positions)
-    unused = read_markers(stage, UNUSED_PATH, traces.meta) if stage.GetPrimAtPath(UNUSED_PATH) else None
+    unused, disputed = (read_markers(stage, path, traces.meta) if stage.GetPrimAtPath(path) else None
+                        for path in (UNUSED_PATH, DISPUTED_PATH))
 
-    repaired = repair_ropes(traces, unused, structure, params)
+    repaired = repair_ropes(traces, unused, structure, params, held_back=disputed)
     report = repaired.report
     provenance = LayerProvenance(
         tool="repair",

@@ -18,13 +18,20 @@ structure is then inferred from the prefix and a second pass is steered by it
 the rope neighbours, eq. 3.10) -- by default three variants of it (orders 2 and
 3, both conflict rules; the first bridges gaps, --no-consensus-bridge: none),
 keeping only the samples they agree on (--no-consensus: one).
-Locations no trace takes go to /Capture/Unused. The traces get static
-nrusd:trace:rope and nrusd:trace:orderAlongRope arrays.
+Locations no trace takes go to /Capture/Unused, those the consensus trackers
+contradicted each other on to /Capture/Disputed ('nrusd repair' holds them
+back, as 'nrusd rope' does). The traces get static nrusd:trace:rope,
+nrusd:trace:orderAlongRope and nrusd:trace:restLengthToNext arrays: the
+prefix's rest lengths, raised to the chords the tracked markers show in
+motion (--rest-quantile), so that 'nrusd track' then 'nrusd repair' does
+what 'nrusd rope' does.
 
 With an actor in the scene (3.4.5), select the rope markers at the prefix by
 trace id (as a plain run numbers them) or by a box; rope traces then continue
 through noise with temporary markers, and the actor's markers are traces with
-rope index -1. The output layer sublayers the input.
+rope index -1; a rope trace's run that keeps a lost actor marker's distances
+to its body neighbours goes to that marker's trace (--rigid-tolerance). The
+output layer sublayers the input.
 
 examples:
   nrusd track ropes_markers.usd -o ropes_traces.usd
@@ -32,6 +39,9 @@ examples:
   nrusd track jump_markers.usd -o jump_traces.usd --rope-region 1.2 0.4 -0.2 1.4 1.6 0.2
   nrusd track ropes_markers.usd -o t.usd --order 3 --search-radius 0.06 --params track.toml
 """
+
+# the fields of RopeParams that steer the tracking stage (the others steer the repair rounds)
+TRACKING_FIELDS = ("rest_quantile", "rigid_tolerance")
 
 
 def add_rope_selection_args(parser: argparse.ArgumentParser) -> None:
@@ -60,6 +70,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         add_progress_arg,
     )
     from nrusd.track import TrackParams
+    from nrusd.track.pipeline import RopeParams
 
     parser.add_argument("input", type=Path, help="raw markers layer (/Capture/Markers)")
     add_output_arg(parser, "traces layer")
@@ -67,6 +78,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="process in reverse time; the stationary part is the end of the session (3.5)")
     add_rope_selection_args(parser)
     add_parameter_args(parser, TrackParams, "tracking parameters (3.4.1)")
+    add_parameter_args(parser, RopeParams, "rope structure and actor (3.4, 3.4.5)", only=TRACKING_FIELDS)
     add_params_file_arg(parser)
     add_progress_arg(parser)
 
@@ -79,38 +91,41 @@ def read_input_markers(path: Path):
 
 
 def run(args: argparse.Namespace) -> int:
+    import dataclasses
+
     from nrusd.capture.model import Provenance
     from nrusd.cli.common import parameters_from_args, progress_bar
     from nrusd.rope.structure import PER_TRACE_ROPE, structure_to_per_trace
-    from nrusd.track import TrackParams, track_rope_and_actor
-    from nrusd.track.pipeline import label_ropes
+    from nrusd.track import TrackParams
+    from nrusd.track.actor import combined_traces
+    from nrusd.track.pipeline import RopeParams, label_rope_scene
     from nrusd.usd import LayerProvenance, check_output_path, write_traces_layer
 
     check_output_path(args.output)
-    params = parameters_from_args(TrackParams, args, section="track")
+    params = dataclasses.replace(parameters_from_args(RopeParams, args, section="rope"),
+                                 track=parameters_from_args(TrackParams, args, section="track"))
     selection = rope_selection_from_args(args)
     frames = read_input_markers(args.input)
     with progress_bar(args, frames.n_frames, "track") as bar:
-        if selection is None:
-            result, structure = label_ropes(frames, params, reverse=args.reverse, progress=bar.update)
-            traces, unused = result.traces, result.unused
-        else:
-            separated = track_rope_and_actor(frames, params, selection, reverse=args.reverse, progress=bar.update)
-            traces, structure = separated.combined_traces()
-            unused = separated.rope.unused
-    per_trace = structure_to_per_trace(structure, traces.n_markers, rest_lengths=False)
+        labeled = label_rope_scene(frames, params, rope_selection=selection, reverse=args.reverse, progress=bar.update)
+    traces, structure = labeled.tracked.traces, labeled.structure
+    if labeled.actor is not None:
+        traces, structure = combined_traces(traces, labeled.actor.traces, structure)
+    per_trace = structure_to_per_trace(structure, traces.n_markers)
     provenance = LayerProvenance(
         tool="track",
-        parameters={"track": params, "reverse": bool(args.reverse),
+        parameters={"track": params.track, "reverse": bool(args.reverse),
+                    **{name: getattr(params, name) for name in TRACKING_FIELDS},
                     "rope_ids": list(selection.ids) if selection else [],
-                    "rope_region": list(selection.region) if selection and selection.region else []},
+                    "rope_region": list(selection.region) if selection and selection.region else [],
+                    "handed_to_actor": labeled.n_handed},
         inputs=(str(args.input),),
     )
-    write_traces_layer(args.output, traces, provenance, sublayers=(str(args.input),), unused=unused,
-                       per_trace=per_trace)
+    write_traces_layer(args.output, traces, provenance, sublayers=(str(args.input),), unused=labeled.unused,
+                       disputed=labeled.disputed, per_trace=per_trace)
     n_measured = int((traces.provenance == Provenance.MEASURED).sum())
     sys.stderr.write(f"nrusd track: {structure.n_ropes} rope(s) of {[len(r) for r in structure.ropes]} markers"
                      f"{'' if selection is None else f', {int((per_trace[PER_TRACE_ROPE] < 0).sum())} actor markers'}\n")
-    print(f"nrusd track: {traces.n_markers} traces, {n_measured} measured samples, "
-          f"{unused.n_points} unused of {frames.n_points} locations -> {args.output}")
+    print(f"nrusd track: {traces.n_markers} traces, {n_measured} measured samples, {labeled.unused.n_points} unused "
+          f"and {labeled.disputed.n_points} disputed of {frames.n_points} locations -> {args.output}")
     return 0

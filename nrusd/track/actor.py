@@ -92,26 +92,24 @@ class SeparatedTracks:
     body_links: tuple[np.ndarray, np.ndarray] = (np.zeros((0, 2), dtype=np.int64), np.zeros(0))
     """((K, 2) actor-trace columns, (K,) metres): each actor trace's nearest actor traces in the prefix."""
 
-    def combined_traces(self) -> tuple[LabeledTraces, RopeStructure]:
-        """Rope and actor traces in one array ordered by id, and the rope structure over its columns."""
-        rope, actor = self.rope.traces, self.actor.traces
-        ids = np.concatenate([rope.ids, actor.ids])
-        order = np.argsort(ids, kind="stable")
-        traces = LabeledTraces(
-            positions=np.concatenate([rope.positions, actor.positions], axis=1)[:, order],
-            provenance=np.concatenate([rope.provenance, actor.provenance], axis=1)[:, order],
-            meta=rope.meta, ids=ids[order],
-        )
-        column_of = np.empty(len(ids), dtype=np.int64)
-        column_of[order] = np.arange(len(ids))  # column of the k-th concatenated trace
-        structure = RopeStructure(ropes=tuple(column_of[r] for r in self.structure.ropes),
-                                  rest_lengths=self.structure.rest_lengths)
-        return traces, structure
-
 
 # an actor marker's two nearest markers in the T pose are mostly on its own limb segment, so their
 # distances hold while it moves (a body is piecewise rigid); both must hold to find a lost trace again
 BODY_LINKS = 2
+
+
+def combined_traces(rope: LabeledTraces, actor: LabeledTraces, structure: RopeStructure) -> tuple[LabeledTraces, RopeStructure]:
+    """Rope and actor traces in one array ordered by id, and the rope structure (over ``rope``'s columns) over its columns."""
+    ids = np.concatenate([rope.ids, actor.ids])
+    order = np.argsort(ids, kind="stable")
+    traces = LabeledTraces(
+        positions=np.concatenate([rope.positions, actor.positions], axis=1)[:, order],
+        provenance=np.concatenate([rope.provenance, actor.provenance], axis=1)[:, order],
+        meta=rope.meta, ids=ids[order],
+    )
+    column_of = np.empty(len(ids), dtype=np.int64)
+    column_of[order] = np.arange(len(ids))  # column of the k-th concatenated trace
+    return traces, RopeStructure(ropes=tuple(column_of[r] for r in structure.ropes), rest_lengths=structure.rest_lengths)
 
 
 def _body_links(means: np.ndarray, columns: np.ndarray, n_links: int = BODY_LINKS) -> tuple[np.ndarray, np.ndarray]:

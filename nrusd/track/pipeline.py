@@ -22,6 +22,11 @@ agree on (``TrackParams.consensus``). A rope does not stretch (3.4.2), so
 before repair the rest lengths the prefix gave rise to the chords the
 tracked markers show in motion (``rest_quantile``; lengths the user gives
 are kept).
+
+The chain is two stages, each a command of its own: :func:`label_rope_scene`
+('nrusd track': labels, structure, unused and disputed locations) and
+:func:`repair_ropes` ('nrusd repair': the rounds); :func:`reconstruct_ropes`
+('nrusd rope') runs both, so the stages one by one give what it gives.
 """
 from __future__ import annotations
 
@@ -253,19 +258,80 @@ def label_ropes(
     return steered, structure
 
 
-def _label_traces(frames, params, rope_selection, user_ropes, reverse, progress):
-    """Tracking stage: (rope TrackResult, structure over its columns, actor TrackResult or None, samples handed
-    from rope to actor traces)."""
+@dataclass(frozen=True)
+class LabeledRopeScene:
+    """Result of :func:`label_rope_scene`: the chain's tracking stage, ready for :func:`repair_ropes`.
+
+    Parameters
+    ----------
+    tracked : TrackResult
+        The rope traces as tracked (3.4.5's temporary markers kept) and the
+        locations they left.
+    structure : RopeStructure
+        Ropes over the rope traces' columns, rest lengths raised to the
+        chords in motion (``RopeParams.rest_quantile``).
+    actor : TrackResult or None
+        The actor's traces (3.4.5).
+    n_handed : int
+        Rope samples handed to actor traces (:func:`hand_rigid_runs_to_actor`).
+    unused : UnlabeledFrames
+        The left locations that repair may add back.
+    disputed : UnlabeledFrames
+        The left locations the consensus trackers contradicted each other on:
+        held back from repair.
+    """
+
+    tracked: TrackResult
+    structure: RopeStructure
+    actor: TrackResult | None
+    n_handed: int
+    unused: UnlabeledFrames
+    disputed: UnlabeledFrames
+
+
+def label_rope_scene(
+    frames: UnlabeledFrames,
+    params: RopeParams = RopeParams(),
+    *,
+    rope_selection: RopeSelection | None = None,
+    user_ropes: dict | None = None,
+    reverse: bool = False,
+    progress: Callable[[int], None] | None = None,
+) -> LabeledRopeScene:
+    """The tracking stage of :func:`reconstruct_ropes` ('nrusd track'): labels, rope structure, what is left.
+
+    Without an actor, :func:`label_ropes`; with one (``rope_selection``),
+    :func:`track_rope_and_actor`, and rope runs that keep a lost actor
+    marker's body-link distances go to its trace. Rest lengths then rise to
+    the tracked chords (unless the user gave them), and the left locations
+    are split into those repair may take and the disputed ones.
+    """
+    require(rope_selection is None or user_ropes is None, ParameterError,
+            "give either a rope selection (actor scene) or the ropes themselves, not both")
     if rope_selection is not None:
         separated = track_rope_and_actor(frames, params.track, rope_selection, reverse=reverse,
                                          direction_weights=(params.gaps.alpha, params.gaps.beta), progress=progress)
         rope, actor, n_handed = hand_rigid_runs_to_actor(separated.rope.traces, separated.actor.traces,
                                                          separated.body_links, params.rigid_tolerance,
                                                          params.unused.min_fill_run)
-        return (replace(separated.rope, traces=rope), separated.structure, replace(separated.actor, traces=actor),
-                n_handed)
-    steered, structure = label_ropes(frames, params.track, user_ropes=user_ropes, reverse=reverse, progress=progress)
-    return steered, structure, None, 0
+        tracked, structure = replace(separated.rope, traces=rope), separated.structure
+        actor = replace(separated.actor, traces=actor)
+    else:
+        tracked, structure = label_ropes(frames, params.track, user_ropes=user_ropes, reverse=reverse, progress=progress)
+        actor, n_handed = None, 0
+    # A rope does not stretch (3.4.2): its rest lengths are at least the chords its markers show in motion
+    # (3.4.5's temporary markers left out)
+    if params.rest_quantile > 0 and not (user_ropes or {}).get("rest_lengths"):
+        structure = rest_lengths_in_motion(structure, _drop_fills(tracked.traces).positions, params.rest_quantile)
+    # Locations the consensus trackers contradict each other on stay out of 3.4.4: added back by
+    # nearest neighbour they repeat the ambiguity that split the trackers (measured on the real
+    # rope DLO1/62: 94 of the 301 locations 3.4.4 added back went to the wrong trace; since then 3.4.4's own
+    # prediction gate, UnusedParams.max_prediction_error, refuses those too)
+    is_disputed = np.isin(tracked.unused_source, tracked.disputed)
+    unused, _ = unused_frames(tracked.unused, is_disputed)
+    disputed, _ = unused_frames(tracked.unused, ~is_disputed)
+    return LabeledRopeScene(tracked=tracked, structure=structure, actor=actor, n_handed=n_handed,
+                            unused=unused, disputed=disputed)
 
 
 @dataclass(frozen=True)
@@ -396,34 +462,24 @@ def reconstruct_ropes(
     -------
     RopeReconstruction
     """
-    require(rope_selection is None or user_ropes is None, ParameterError,
-            "give either a rope selection (actor scene) or the ropes themselves, not both")
-    tracked, structure, actor, n_handed = _label_traces(frames, params, rope_selection, user_ropes, reverse, progress)
+    labeled = label_rope_scene(frames, params, rope_selection=rope_selection, user_ropes=user_ropes, reverse=reverse,
+                               progress=progress)
     # 3.4.5: temporary markers only carry the segmentation through noise; the rope itself
     # is then rebuilt by repairing swaps and gaps and adding unused data
-    traces = _drop_fills(tracked.traces)
-    if params.rest_quantile > 0 and not (user_ropes or {}).get("rest_lengths"):
-        structure = rest_lengths_in_motion(structure, traces.positions, params.rest_quantile)
-    # Locations the consensus trackers contradict each other on stay out of 3.4.4: added back by
-    # nearest neighbour they repeat the ambiguity that split the trackers (measured on the real
-    # rope DLO1/62: 94 of the 301 locations 3.4.4 added back went to the wrong trace; since then 3.4.4's own
-    # prediction gate, UnusedParams.max_prediction_error, refuses those too)
-    is_disputed = np.isin(tracked.unused_source, tracked.disputed)
-    unused, _ = unused_frames(tracked.unused, is_disputed)
-    disputed, _ = unused_frames(tracked.unused, ~is_disputed)
-    repaired = repair_ropes(traces, unused, structure, params, held_back=disputed)
+    structure, actor, disputed = labeled.structure, labeled.actor, labeled.disputed
+    repaired = repair_ropes(labeled.tracked.traces, labeled.unused, structure, params, held_back=disputed)
     report = {
         "reverse": bool(reverse),
         "n_ropes": structure.n_ropes,
         "n_rope_markers": int(sum(len(r) for r in structure.ropes)),
         "n_actor_markers": 0 if actor is None else int(actor.traces.n_markers),
-        "handed_to_actor": n_handed,
+        "handed_to_actor": labeled.n_handed,
         "disputed": int(disputed.n_points),
         **repaired.report,
     }
     if frames.labels is not None:
         report["labeling"] = score_labeling(match_source(repaired.traces, frames), frames.labels).as_dict()
-        report["labeling_tracker"] = score_labeling(tracked.source, frames.labels).as_dict()
+        report["labeling_tracker"] = score_labeling(labeled.tracked.source, frames.labels).as_dict()
     return RopeReconstruction(traces=repaired.traces, unused=repaired.unused, structure=structure,
                               actor_traces=None if actor is None else actor.traces, rounds=repaired.rounds,
                               converged=repaired.converged, report=report)

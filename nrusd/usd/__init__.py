@@ -20,6 +20,7 @@ from nrusd.usd.layer import (  # noqa: E402
 )
 from nrusd.usd.layers import (  # noqa: E402
     CAPTURE_PATH,
+    DISPUTED_PATH,
     MARKERS_PATH,
     TRACES_PATH,
     UNUSED_PATH,
@@ -44,6 +45,7 @@ from nrusd.usd.wind import (  # noqa: E402
 
 __all__ = [
     "CAPTURE_PATH",
+    "DISPUTED_PATH",
     "MARKERS_PATH",
     "TRACES_PATH",
     "UNUSED_PATH",

@@ -23,6 +23,7 @@ CAPTURE_PATH = "/Capture"
 MARKERS_PATH = "/Capture/Markers"
 TRACES_PATH = "/Capture/Traces"
 UNUSED_PATH = "/Capture/Unused"
+DISPUTED_PATH = "/Capture/Disputed"  # left locations the consensus trackers contradicted each other on
 
 
 def write_markers_layer(
@@ -52,14 +53,17 @@ def write_traces_layer(
     *,
     sublayers: tuple[str, ...] = (),
     unused: UnlabeledFrames | None = None,
+    disputed: UnlabeledFrames | None = None,
     per_trace: dict[str, np.ndarray] | None = None,
 ):
-    """Write labeled traces (``/Capture/Traces``) and optionally unused points (``/Capture/Unused``)."""
+    """Write labeled traces (``/Capture/Traces``) and optionally unused points (``/Capture/Unused``) and the
+    disputed ones that repair holds back (``/Capture/Disputed``)."""
     stage = create_stage(
         output_path, rate=traces.rate, start=0, end=traces.n_frames - 1, provenance=provenance, sublayers=sublayers
     )
     apply_capture_meta(stage.GetPrimAtPath(CAPTURE_PATH), traces.meta)
     define_traces(stage, TRACES_PATH, traces, per_trace=per_trace)
-    if unused is not None:
-        define_markers(stage, UNUSED_PATH, unused)
+    for path, points in ((UNUSED_PATH, unused), (DISPUTED_PATH, disputed)):
+        if points is not None:
+            define_markers(stage, path, points)
     return save_stage(stage, output_path)
