@@ -186,13 +186,20 @@ def _folding_rope():
     return positions, structure
 
 
-def test_a_marker_inside_a_folding_rope_hands_its_own_rope_ends_run_back():
-    # ribbon seed 23: as the rope folds, the trace of marker 2 carries on with the end, whose own trace is
-    # lost, and marker 2 is hidden; its segment to marker 1 stretches as the end swings on
+def _end_folded_onto(column: int):
+    """(truth, tracked, structure): :func:`_folding_rope` with the end's trace lost from frame 48 and the trace
+    of marker ``column`` carrying on with the end from frame 50."""
     positions, structure = _folding_rope()
     tracked = positions.copy()
     tracked[48:, 4] = np.nan
-    tracked[50:, 2] = positions[50:, 4]
+    tracked[50:, column] = positions[50:, 4]
+    return positions, tracked, structure
+
+
+def test_a_marker_inside_a_folding_rope_hands_its_own_rope_ends_run_back():
+    # ribbon seed 23: as the rope folds, the trace of marker 2 carries on with the end, whose own trace is
+    # lost, and marker 2 is hidden; its segment to marker 1 stretches as the end swings on
+    positions, tracked, structure = _end_folded_onto(2)
     repaired, report = repair_swaps(LabeledTraces.from_positions(tracked, CaptureMeta(rate=100.0)), structure)
     assert report.swaps[:, 1:].tolist() == [[2, 4]]
     np.testing.assert_array_equal(repaired.positions[50:, 4], positions[50:, 4])
@@ -220,10 +227,7 @@ def test_a_marker_does_not_hand_its_run_to_an_end_that_is_only_hidden():
 def test_a_marker_does_not_hand_its_run_to_the_lost_end_next_to_it():
     # marker 3's trace holds the folded end's location and the end's trace is lost: the end's one segment
     # is marker 3's own, so nothing could check the move
-    positions, structure = _folding_rope()
-    tracked = positions.copy()
-    tracked[48:, 4] = np.nan
-    tracked[50:, 3] = positions[50:, 4]
+    _, tracked, structure = _end_folded_onto(3)
     _, report = repair_swaps(LabeledTraces.from_positions(tracked, CaptureMeta(rate=100.0)), structure)
     assert not (report.swaps[:, 1:] == [3, 4]).all(axis=1).any()
 
