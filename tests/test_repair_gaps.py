@@ -149,6 +149,23 @@ def test_trace_ends_are_extrapolated_and_an_empty_trace_stays_empty(ropes):
     assert (off.provenance[:30, 4] == Provenance.MISSING).all()
 
 
+def test_an_interior_marker_lost_to_the_end_is_held_between_its_neighbours():
+    from nrusd.capture.model import CaptureMeta
+
+    # a straight 5-marker rope swinging as a pendulum; the middle marker is lost from frame 40 to the end
+    angle = 0.6 * np.sin(np.arange(200) / 20.0)
+    along = 0.2 * np.arange(5)
+    positions = np.stack([np.outer(np.sin(angle), along), -np.outer(np.cos(angle), along), np.zeros((200, 5))], axis=-1)
+    truth = LabeledTraces.from_positions(positions, CaptureMeta(rate=100.0))
+    structure = RopeStructure.from_positions([np.arange(5)], positions[0])
+    filled = fill_gaps(cut(truth, (2, 40, 200)), structure)
+    assert (filled.provenance[40:, 2] == Provenance.EXTRAPOLATED).all()
+    error = np.linalg.norm(filled.positions[40:, 2] - positions[40:, 2], axis=-1)
+    # the offset to one neighbour turns with the rope: held fixed, it misses by up to 18 cm here
+    held = positions[40:, 1] + positions[39, 2] - positions[39, 1]
+    assert error.max() < 1e-9 and np.linalg.norm(held - positions[40:, 2], axis=-1).max() > 0.15
+
+
 def test_midpoint_estimate_is_exact_for_a_rigidly_translating_pair():
     offset = np.array([0.05, -0.19, 0.02])
     m_j = np.array([[0.0, 1.0, 0.0], [0.1, 1.1, 0.0], [0.2, 1.2, 0.0]])  # frames k, c, k+n

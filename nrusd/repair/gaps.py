@@ -872,15 +872,26 @@ class _GapFiller:
         return frame + int(missing[0]) if len(missing) else hi
 
     def fill_extrapolated(self, gap: Gap) -> None:
-        """Hold the offset to the nearest neighbour from the known end (or the position, with none)."""
+        """Hold the offset from the known end to the midpoint of the two neighbours of an interior marker, else
+        to the nearest neighbour (or the position, with none).
+
+        Between two neighbours a marker bends off their midpoint by little,
+        while its offset to one neighbour is a whole segment that turns as the
+        rope swings (dangling-ropes seed 42: a middle marker lost for the last
+        6 s was extrapolated 9-20 cm off, too far for 3.4.4 to find it again).
+        """
         known = gap.stop if gap.start == 0 else gap.start - 1
         first, last = min(known, gap.start), max(known, gap.stop - 1)
         neighbours = self.neighbours(gap.column, first, last)
+        rope = self.structure.ropes[self.rope_of[gap.column]]
+        sides = [int(m) for m in self.mates[gap.column, :2]]
+        if gap.column in (rope[0], rope[-1]) or not set(sides) <= set(neighbours):
+            sides = neighbours[:1]
         p = self.positions
         rows = slice(gap.start, gap.stop)
-        if neighbours:
-            j = neighbours[0]
-            self.write(rows, gap.column, p[rows, j] + (p[known, gap.column] - p[known, j]), Provenance.EXTRAPOLATED)
+        if sides:
+            centre = p[:, sides].mean(axis=1)
+            self.write(rows, gap.column, centre[rows] + (p[known, gap.column] - centre[known]), Provenance.EXTRAPOLATED)
         else:
             self.write(rows, gap.column, p[known, gap.column], Provenance.EXTRAPOLATED)
 
