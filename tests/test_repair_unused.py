@@ -10,6 +10,7 @@ from test_repair_stretch import make_swinging_ropes
 from nrusd.capture.model import CaptureMeta, LabeledTraces, Provenance, UnlabeledFrames
 from nrusd.errors import CaptureContentError, ParameterError
 from nrusd.repair.unused import (
+    hand_over_bridging_runs,
     UnusedParams,
     add_unused,
     switch_at_jumps,
@@ -361,3 +362,44 @@ def test_traces_swapped_where_two_ropes_touch_are_exchanged_back_at_the_pass():
     short = cloud(traces.n_frames, {f: [truth[f, 3]] for f in range(69, 75)}, traces.meta)
     switched, _, _ = switch_at_passes(traces, short, structure)
     np.testing.assert_array_equal(switched.positions, traces.positions)
+
+
+def _bridged_gap_scene():
+    """Two 3-marker ropes 0.1 m apart moving at constant velocity; rope 0's end (trace 2) is lost in frames
+    40-59 and rope 1's end (trace 5) jumps onto that marker for those frames, its own marker hidden.
+    Returns (truth (F, 6, 3), tracked traces, structure)."""
+    n_frames, t = 100, np.arange(100)[:, None]
+    meta = CaptureMeta(rate=100.0, source_format="synthetic")
+    base = np.array([[0.0, 2.0, 0.0], [0.0, 1.8, 0.0], [0.0, 1.6, 0.0]])
+    positions = np.concatenate([base, base + [0.1, 0.0, 0.0]])[None] + 0.002 * t[:, :, None] * np.array([1.0, 0.0, 0.5])
+    tracked = positions.copy()
+    tracked[40:60, 2] = np.nan
+    tracked[40:60, 5] = positions[40:60, 2]
+    tracked[60:63, 5] = np.nan
+    structure = RopeStructure((np.arange(3), np.arange(3, 6)), (np.array([0.2, 0.2]), np.array([0.2, 0.2])))
+    return positions, LabeledTraces.from_positions(tracked, meta), structure
+
+
+def test_a_run_that_bridges_another_traces_gap_moves_into_it():
+    truth, traces, structure = _bridged_gap_scene()
+    moved, n_moved = hand_over_bridging_runs(traces, structure)
+    assert n_moved == 1
+    np.testing.assert_array_equal(moved.positions[:, 2], truth[:, 2])
+    assert (moved.provenance[40:60, 2] == Provenance.SWAPPED).all() and np.isnan(moved.positions[40:63, 5]).all()
+    np.testing.assert_array_equal(moved.positions[:40], traces.positions[:40])
+
+
+def test_a_run_that_is_its_traces_own_way_stays():
+    # the same frames held by a trace that goes on smoothly into them: its own marker, whatever fits the gap
+    truth, traces, structure = _bridged_gap_scene()
+    positions = traces.positions.copy()
+    positions[:, 5] = truth[:, 2] + [0.005, 0.0, 0.0]  # rope 1's end runs beside rope 0's the whole time
+    traces = LabeledTraces.from_positions(positions, traces.meta)
+    moved, n_moved = hand_over_bridging_runs(traces, structure)
+    assert n_moved == 0
+    np.testing.assert_array_equal(moved.positions, traces.positions)
+    # a run that leaves the gap's way on one side is not the lost marker's either
+    _, traces, _ = _bridged_gap_scene()
+    positions = traces.positions.copy()
+    positions[59, 5] += [0.03, 0.0, 0.0]
+    assert hand_over_bridging_runs(LabeledTraces.from_positions(positions, traces.meta), structure)[1] == 0

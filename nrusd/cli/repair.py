@@ -13,7 +13,8 @@ DESCRIPTION = """Repair the rope traces of /Capture/Traces in rounds, as 'nrusd 
      that lies on a lost middle marker of its rope moves there;
   2. switches: a trace that went on with the marker it passed, or jumped to
      another marker, takes back its own marker from /Capture/Unused where that
-     carries it on (the samples it gives up are unused data again);
+     carries it on (the samples it gives up are unused data again); a run that
+     a trace jumped onto and that bridges another trace's gap goes to that gap;
   3. unused data (3.4.4, eq. 3.9): locations in /Capture/Unused that fit a gap's
      ends without stretching the rope, where the trace's velocity carries it
      (--unused-max-prediction-error), are added back, until none fit;

@@ -45,6 +45,7 @@ from scipy.spatial import cKDTree
 
 from nrusd.capture.model import LabeledTraces, Provenance, UnlabeledFrames
 from nrusd.errors import CaptureContentError, ParameterError, require
+from nrusd.repair.gaps import find_gaps
 from nrusd.repair.stretch import check_alpha, segments_of_traces
 from nrusd.rope.structure import RopeStructure
 
@@ -606,3 +607,61 @@ def switch_at_jumps(
         length = int(np.argmin(later)) if not later.all() else len(later)
         switcher.switch(col, frame + np.arange(length), frame + np.arange(len(chain)), chain)
     return switcher.result()
+
+
+def hand_over_bridging_runs(
+    traces: LabeledTraces,
+    structure: RopeStructure,
+    params: UnusedParams = UnusedParams(),
+) -> tuple[LabeledTraces, int]:
+    """Give a rope trace's gap the other trace's run that bridges it, where that run is not the other's own way.
+
+    Where two ropes touch, a trace can jump onto another rope's marker
+    whose own trace lost it, and no segment stretches (3.4.2 sees nothing).
+    Once 3.4.4 finds that marker again on both sides of the run, it shows:
+    the trace of the marker has a gap whose two sides carry it (eq. 3.1,
+    s = 2, forward from before the gap and backward from after it) to
+    within ``max_prediction_error`` of the run's first and last samples,
+    while the run's trace enters and leaves it by a jump (more than
+    ``min_jump`` off its own prediction) or a gap. The run, present over the
+    whole gap, moves to the gap (``Provenance.SWAPPED``) and its trace gets
+    a gap for 3.4.3 and 3.4.4 (dangling-ropes seed 42).
+
+    Returns
+    -------
+    (LabeledTraces, int)
+        The traces and the number of runs moved.
+    """
+    positions, provenance = traces.positions.copy(), traces.provenance.copy()
+    present = provenance != Provenance.MISSING
+    n_frames = traces.n_frames
+    columns = np.concatenate(structure.ropes) if structure.ropes else np.zeros(0, dtype=np.int64)
+
+    def enters_by_jump(col: int, frame: int, step: int) -> bool:
+        """Whether ``col`` reaches its sample at ``frame`` from the side ``-step`` by a gap or a jump."""
+        one, two = frame - step, frame - 2 * step
+        if not (0 <= two < n_frames and present[one, col] and present[two, col]):
+            return True
+        return bool(np.linalg.norm(positions[frame, col] - 2.0 * positions[one, col] + positions[two, col]) > params.min_jump)
+
+    n_moved = 0
+    for gap in find_gaps(present[:, columns]):
+        col, start, stop = int(columns[gap.column]), gap.start, gap.stop
+        if start < 2 or stop > n_frames - 2 or not present[[start - 2, start - 1, stop, stop + 1], col].all():
+            continue  # both sides must carry the trace into the gap
+        forward = 2.0 * positions[start - 1, col] - positions[start - 2, col]
+        backward = 2.0 * positions[stop, col] - positions[stop + 1, col]
+        for other in columns[present[start:stop, columns].all(axis=0)].tolist():
+            if (other == col or np.linalg.norm(positions[start, other] - forward) > params.max_prediction_error
+                    or np.linalg.norm(positions[stop - 1, other] - backward) > params.max_prediction_error
+                    or not (enters_by_jump(other, start, 1) and enters_by_jump(other, stop - 1, -1))):
+                continue
+            rows = slice(start, stop)
+            codes = provenance[rows, other]
+            positions[rows, col] = positions[rows, other]
+            provenance[rows, col] = np.where(codes == Provenance.MEASURED, Provenance.SWAPPED, codes)
+            positions[rows, other], provenance[rows, other] = np.nan, Provenance.MISSING
+            present[rows, col], present[rows, other] = True, False
+            n_moved += 1
+            break
+    return traces.replace(positions=positions, provenance=provenance), n_moved

@@ -45,6 +45,7 @@ from nrusd.repair.swaps import SwapParams, move_ends_into_lost_middles, repair_s
 from nrusd.repair.unused import (
     UnusedParams,
     add_unused,
+    hand_over_bridging_runs,
     switch_at_jumps,
     switch_at_passes,
 )
@@ -355,8 +356,9 @@ def repair_ropes(
 ) -> RopeRepair:
     """Rounds of repair until the ropes converge (3.4, Fig. 3.2's loop; items 4-7 of issue 3).
 
-    Each round: swaps (3.4.2) and rope ends moved into lost middles, switches
-    at passes and jumps to the unused data, unused data added back (3.4.4),
+    Each round: swaps (3.4.2), rope ends moved into lost middles and runs
+    that bridge another trace's gap moved into it, switches at passes and
+    jumps to the unused data, unused data added back (3.4.4),
     gaps filled (3.4.3), then :func:`check_ropes`. It stops when every rope
     converges, when a round changes nothing, or after ``params.max_rounds``;
     each new round starts from the measured and recovered samples again.
@@ -382,13 +384,14 @@ def repair_ropes(
     nothing = UnlabeledFrames(np.zeros((0, 3)), np.zeros(traces.n_frames + 1, dtype=np.int64), traces.meta)
     unused = nothing if unused is None else unused
     held_back = nothing if held_back is None else held_back
-    rounds_report, n_swaps, n_recovered, n_moved_into_middles = [], 0, 0, 0
+    rounds_report, n_swaps, n_recovered, n_moved_into_middles, n_bridging = [], 0, 0, 0, 0
     n_switched = {"switched_at_passes": 0, "switched_at_jumps": 0}
     checks, rounds, estimate = [], 0, None
     for rounds in range(1, params.max_rounds + 1):
         before = traces.provenance.copy()
         traces, swap_report = repair_swaps(traces, structure, params.swaps, method=params.swap_method)
         traces, n_folded = move_ends_into_lost_middles(traces, structure, params.swaps)
+        traces, n_bridged = hand_over_bridging_runs(traces, structure, params.unused)
         switched_traces = {}
         for name, switch in (("switched_at_passes", switch_at_passes), ("switched_at_jumps", switch_at_jumps)):
             switched, unused, _ = switch(traces, unused, structure, params.unused)  # given-up samples are unused again
@@ -403,14 +406,16 @@ def repair_ropes(
         added = n_before - unused.n_points
         n_swaps += swap_report.n_swaps
         n_moved_into_middles += n_folded
+        n_bridging += n_bridged
         n_recovered += added
         for name, count in switched_traces.items():
             n_switched[name] += count
         rounds_report.append({"round": rounds, "swaps": swap_report.n_swaps, "swap_candidates": swap_report.n_candidates,
-                              "moved_into_lost_middles": n_folded,
+                              "moved_into_lost_middles": n_folded, "bridging_runs_moved": n_bridged,
                               "recovered_unused": added, **switched_traces, "ropes": checks,
                               "messages": list(swap_report.messages)})
-        unchanged = (swap_report.n_swaps == 0 and n_folded == 0 and added == 0 and not any(switched_traces.values())
+        unchanged = (swap_report.n_swaps == 0 and n_folded == 0 and n_bridged == 0 and added == 0
+                     and not any(switched_traces.values())
                      and np.array_equal(before, kept.provenance))
         if all(row["converged"] for row in checks) or unchanged or rounds == params.max_rounds:
             break
@@ -422,6 +427,7 @@ def repair_ropes(
         "rounds": rounds,
         "swaps": n_swaps,
         "moved_into_lost_middles": n_moved_into_middles,
+        "bridging_runs_moved": n_bridging,
         "recovered_unused": n_recovered,
         **n_switched,
         "unused_left": int(unused.n_points),
