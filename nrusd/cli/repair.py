@@ -140,7 +140,7 @@ def run(args: argparse.Namespace) -> int:
         tool="repair",
         parameters={**nested, **{name: getattr(params, name) for name in ROUND_FIELDS},
                     "result": {key: report[key] for key in ("rounds", "converged", "swaps", "moved_into_lost_middles",
-                                                            "switched_at_passes", "switched_at_jumps",
+                                                            "bridging_runs_moved", "switched_at_passes", "switched_at_jumps",
                                                             "recovered_unused", "unused_left")}},
         inputs=(str(args.input),),
     )
