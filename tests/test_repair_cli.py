@@ -124,6 +124,10 @@ def test_bad_parameter_exits_2_before_reading(run_cli, traces_layer, tmp_path):
     path, _, _ = traces_layer
     code, _, err = run_cli("repair", path, "-o", tmp_path / "out.usda", "--swap-alpha", "2")
     assert code == 2 and "alpha" in err and err.count("\n") == 1
+    for flag, value, name in (("--max-rounds", "0", "max_rounds"), ("--swap-method", "fast", "swap_method")):
+        code, _, err = run_cli("repair", path, "-o", tmp_path / "out.usda", flag, value)
+        assert code == 2 and name in err and err.count("\n") == 1
+    assert not (tmp_path / "out.usda").exists()
     code, _, err = run_cli("repair", path, "-o", tmp_path / "out.txt")
     assert code == 2 and "out.txt" in err
 
