@@ -97,6 +97,7 @@ def test_track_bad_inputs_give_one_line_and_no_output(tmp_path, run_cli, scene):
         ((good, "-o", out, "--assignment", "greedy"), "assignment"),
         ((good, "-o", out, "--gamma", "0.1", "0.1"), "gamma"),
         ((good, "-o", out, "--rope-ids", "999"), "rope ids"),
+        ((good, "-o", out, "--rest-quantile", "1.5"), "rest_quantile"),
         ((good, "-o", tmp_path / "out.txt"), "must end in"),
     ]
     for args, message in cases:
