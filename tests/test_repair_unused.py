@@ -10,9 +10,9 @@ from test_repair_stretch import make_swinging_ropes
 from nrusd.capture.model import CaptureMeta, LabeledTraces, Provenance, UnlabeledFrames
 from nrusd.errors import CaptureContentError, ParameterError
 from nrusd.repair.unused import (
-    hand_over_bridging_runs,
     UnusedParams,
     add_unused,
+    hand_over_bridging_runs,
     switch_at_jumps,
     switch_at_passes,
 )
@@ -224,7 +224,7 @@ def _passing_marker_scene(marker_seen_after_the_run: bool):
 
 def test_a_trace_switches_at_a_pass_to_its_marker_when_its_run_ends_stretching_the_rope():
     traces, unused, structure, true_end = _passing_marker_scene(marker_seen_after_the_run=True)
-    switched, left, given_up = switch_at_passes(traces, unused, structure)
+    switched, left, _, given_up = switch_at_passes(traces, unused, structure)
     np.testing.assert_array_equal(switched.positions[40:, 2], true_end[40:])
     assert (switched.provenance[40:, 2] == Provenance.RECOVERED_UNUSED).all()
     assert given_up[40:55, 2].all() and given_up.sum() == 15  # the passing marker's run is unused data again
@@ -237,12 +237,12 @@ def test_a_trace_switches_at_a_pass_to_its_marker_when_its_run_ends_stretching_t
 def test_no_switch_where_the_run_just_ends_or_the_other_way_is_no_longer():
     # the passing marker hidden from frame 55: nothing shows the run was the wrong one
     traces, unused, structure, _ = _passing_marker_scene(marker_seen_after_the_run=False)
-    switched, left, given_up = switch_at_passes(traces, unused, structure)
+    switched, left, _, given_up = switch_at_passes(traces, unused, structure)
     assert not given_up.any() and left.n_points == unused.n_points
     np.testing.assert_array_equal(switched.positions, traces.positions)
     # the way through the unused data (60 frames) must last pass_gain times as long as the run it replaces (15)
     traces, unused, structure, _ = _passing_marker_scene(marker_seen_after_the_run=True)
-    _, _, given_up = switch_at_passes(traces, unused, structure, UnusedParams(pass_gain=4.5))
+    _, _, _, given_up = switch_at_passes(traces, unused, structure, UnusedParams(pass_gain=4.5))
     assert not given_up.any()
 
 
@@ -270,7 +270,7 @@ def _jumping_end_scene(other_seen_before: int):
 
 def test_a_trace_that_jumps_to_another_marker_keeps_the_side_its_unused_data_carries_on():
     traces, unused, structure, true_end = _jumping_end_scene(other_seen_before=0)
-    switched, left, given_up = switch_at_jumps(traces, unused, structure)
+    switched, left, _, given_up = switch_at_jumps(traces, unused, structure)
     np.testing.assert_array_equal(switched.positions[:, 2], true_end)
     assert (switched.provenance[41:, 2] == Provenance.RECOVERED_UNUSED).all()
     assert given_up[41:81, 2].all() and given_up.sum() == 40  # the other marker's run is unused data again
@@ -286,14 +286,14 @@ def test_a_jump_is_left_where_the_run_before_it_does_not_go_on():
     keep = unused.frame_of_point() < 41
     unused = cloud(traces.n_frames, {f: [p] for f, p in zip(unused.frame_of_point()[keep], unused.positions[keep])},
                    traces.meta)
-    switched, left, given_up = switch_at_jumps(traces, unused, structure)
+    switched, left, _, given_up = switch_at_jumps(traces, unused, structure)
     assert not given_up.any() and left.n_points == unused.n_points == 41
     np.testing.assert_array_equal(switched.positions, traces.positions)
     # nothing unused: the same
-    _, _, given_up = switch_at_jumps(traces, cloud(traces.n_frames, {0: [[5.0, 5.0, 5.0]]}, traces.meta), structure)
+    _, _, _, given_up = switch_at_jumps(traces, cloud(traces.n_frames, {0: [[5.0, 5.0, 5.0]]}, traces.meta), structure)
     assert not given_up.any()
     # the end seen on after the jump: it takes its marker back, whatever was seen before
-    _, _, given_up = switch_at_jumps(*_jumping_end_scene(other_seen_before=41)[:3])
+    _, _, _, given_up = switch_at_jumps(*_jumping_end_scene(other_seen_before=41)[:3])
     assert given_up[41:81, 2].all() and given_up.sum() == 40
 
 
@@ -305,7 +305,7 @@ def test_a_jump_gives_up_only_the_run_up_to_the_next_jump():
     positions[81:, 2] = true_end[81:]
     traces = LabeledTraces.from_positions(positions, traces.meta)
     points = {f: [true_end[f]] for f in range(41, 81)}
-    switched, left, given_up = switch_at_jumps(traces, cloud(traces.n_frames, points, traces.meta), structure)
+    switched, left, _, given_up = switch_at_jumps(traces, cloud(traces.n_frames, points, traces.meta), structure)
     np.testing.assert_array_equal(switched.positions[:, 2], true_end)
     assert given_up[41:81, 2].all() and given_up.sum() == 40
     np.testing.assert_array_equal(left.positions, traces.positions[41:81, 2])
@@ -318,9 +318,9 @@ def test_a_continuation_goes_on_through_a_whip_where_only_one_location_is_near()
     stepped = true_end + np.where(np.arange(len(true_end))[:, None] >= 45, [-0.025, 0.0, 0.0], 0.0)
     points = {f: [stepped[f]] for f in range(41, traces.n_frames)}
     unused = cloud(traces.n_frames, points, traces.meta)
-    switched, _, given_up = switch_at_jumps(traces, unused, structure)
+    switched, _, _, given_up = switch_at_jumps(traces, unused, structure)
     np.testing.assert_array_equal(switched.positions[41:, 2], stepped[41:])
-    _, _, given_up = switch_at_jumps(traces, unused, structure, UnusedParams(whip_radius=0.0))
+    _, _, _, given_up = switch_at_jumps(traces, unused, structure, UnusedParams(whip_radius=0.0))
     assert not given_up.any()  # the way on stops at the step, 4 frames: not enough to show which side is right
 
 
@@ -354,13 +354,13 @@ def test_traces_swapped_where_two_ropes_touch_are_exchanged_back_at_the_pass():
     # dangling-ropes seed 20: the ropes touch, so no segment stretches and 3.4.2's test sees no swap; the
     # wrong run ends where B's end leaves A's reach, and B's end goes on in the unused data
     traces, unused, structure, truth = _crossing_ends_scene()
-    switched, left, given_up = switch_at_passes(traces, unused, structure)
+    switched, left, _, given_up = switch_at_passes(traces, unused, structure)
     np.testing.assert_array_equal(switched.positions, truth)
     assert (switched.provenance[69:, 3] == Provenance.RECOVERED_UNUSED).all()
     assert not given_up.any() and left.n_points == 0
     # B's end hidden after frame 75: 6 frames on are not twice the 29 frames exchanged
     short = cloud(traces.n_frames, {f: [truth[f, 3]] for f in range(69, 75)}, traces.meta)
-    switched, _, _ = switch_at_passes(traces, short, structure)
+    switched, _, _, _ = switch_at_passes(traces, short, structure)
     np.testing.assert_array_equal(switched.positions, traces.positions)
 
 
@@ -368,7 +368,7 @@ def _bridged_gap_scene():
     """Two 3-marker ropes 0.1 m apart moving at constant velocity; rope 0's end (trace 2) is lost in frames
     40-59 and rope 1's end (trace 5) jumps onto that marker for those frames, its own marker hidden.
     Returns (truth (F, 6, 3), tracked traces, structure)."""
-    n_frames, t = 100, np.arange(100)[:, None]
+    t = np.arange(100)[:, None]
     meta = CaptureMeta(rate=100.0, source_format="synthetic")
     base = np.array([[0.0, 2.0, 0.0], [0.0, 1.8, 0.0], [0.0, 1.6, 0.0]])
     positions = np.concatenate([base, base + [0.1, 0.0, 0.0]])[None] + 0.002 * t[:, :, None] * np.array([1.0, 0.0, 0.5])
@@ -403,3 +403,50 @@ def test_a_run_that_is_its_traces_own_way_stays():
     positions = traces.positions.copy()
     positions[59, 5] += [0.03, 0.0, 0.0]
     assert hand_over_bridging_runs(LabeledTraces.from_positions(positions, traces.meta), structure)[1] == 0
+
+
+def _found_again_scene(on_its_own_marker: bool = False):
+    """A 3-marker rope moving at 1 cm/frame whose end's trace, lost at frame 40, is found again at 41 on another
+    marker 1 cm from its prediction that moves at half the speed (for 19 frames); the end itself is hidden up to
+    frame 44 and its locations from 45 on are unused. Returns (traces, unused, structure, the end's path)."""
+    n_frames, t = 100, np.arange(100)
+    meta = CaptureMeta(rate=100.0, source_format="synthetic")
+    positions = np.stack([np.column_stack([0.01 * t, np.full(n_frames, y), np.zeros(n_frames)]) for y in (2.0, 1.8, 1.6)],
+                         axis=1)
+    true_end = positions[:, 2].copy()
+    other = true_end[41] + np.column_stack([0.005 * (t - 41) - 0.008, np.full(n_frames, -0.006), np.zeros(n_frames)])
+    positions[40, 2] = np.nan
+    if not on_its_own_marker:
+        positions[41:60, 2], positions[60:, 2] = other[41:60], np.nan
+    points = {f: [(other if on_its_own_marker else true_end)[f]] for f in range(45, n_frames)}
+    structure = RopeStructure((np.arange(3),), (np.array([0.2, 0.2]),))
+    return LabeledTraces.from_positions(positions, meta), cloud(n_frames, points, meta), structure, true_end
+
+
+def test_a_trace_found_again_near_its_way_on_another_marker_takes_back_its_own():
+    # dangling-ropes seed 90: the run found again lies within the tracker's reach of the prediction, but its
+    # marker moves off the way, while the end's own marker comes back on it
+    traces, unused, structure, true_end = _found_again_scene()
+    switched, left, _, given_up = switch_at_jumps(traces, unused, structure)
+    np.testing.assert_array_equal(switched.positions[45:, 2], true_end[45:])
+    assert np.isnan(switched.positions[40:45, 2]).all() and given_up[41:60, 2].all() and given_up.sum() == 19
+    np.testing.assert_array_equal(left.positions, traces.positions[41:60, 2])
+    # found again on its own marker, with another marker's way in the unused data: it stays
+    traces, unused, structure, _ = _found_again_scene(on_its_own_marker=True)
+    kept, _, _, given_up = switch_at_jumps(traces, unused, structure)
+    assert not given_up.any()
+    np.testing.assert_array_equal(kept.positions, traces.positions)
+
+
+def test_held_back_locations_carry_a_switch_and_come_back_apart():
+    # the end's own locations are held back (the consensus trackers disputed them): a switch may take them,
+    # the samples it gives up are unused data, and what it does not take stays held back
+    traces, held, structure, true_end = _found_again_scene()
+    ghost = cloud(traces.n_frames, {10: [[5.0, 5.0, 5.0]]}, traces.meta)
+    switched, left, held_left, given_up = switch_at_jumps(traces, ghost, structure, held_back=held)
+    np.testing.assert_array_equal(switched.positions[45:, 2], true_end[45:])
+    assert left.n_points == 1 + 19 and held_left.n_points == 0 and given_up.sum() == 19
+    # held back but not taken: returned as held back
+    far = cloud(traces.n_frames, {f: [true_end[f] + [0.0, 0.0, 1.0]] for f in range(45, 50)}, traces.meta)
+    result = switch_at_jumps(traces, ghost, structure, held_back=far)
+    assert result.held_back.n_points == 5 and result.unused.n_points == 1 and not result.given_up.any()

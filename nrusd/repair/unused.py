@@ -39,6 +39,7 @@ marker to another and keeps the side the unused data carries on.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -307,19 +308,37 @@ def _subset(unused: UnlabeledFrames, keep: np.ndarray) -> UnlabeledFrames:
     )
 
 
-class _Switcher:
-    """Rope traces and the unused data they may switch to, with their eq. 3.4 and eq. 3.1 checks (3.4.2 with 3.4.4)."""
+class Switched(NamedTuple):
+    """Result of :func:`switch_at_passes` and :func:`switch_at_jumps`."""
 
-    def __init__(self, traces: LabeledTraces, unused: UnlabeledFrames, structure: RopeStructure, params: UnusedParams):
+    traces: LabeledTraces  # new samples RECOVERED_UNUSED
+    unused: UnlabeledFrames | None  # the locations still unused, with the samples the traces gave up
+    held_back: UnlabeledFrames | None  # the held-back locations not taken
+    given_up: np.ndarray  # (F, M) bool: where the given-up samples were
+
+
+class _Switcher:
+    """Rope traces and the unused data they may switch to, with their eq. 3.4 and eq. 3.1 checks (3.4.2 with 3.4.4).
+
+    ``unused`` here holds the unused and the held-back locations together, frame by frame;
+    ``is_held (P,)`` tells them apart.
+    """
+
+    def __init__(self, traces: LabeledTraces, unused: UnlabeledFrames, held_back: UnlabeledFrames | None,
+                 structure: RopeStructure, params: UnusedParams):
         pairs, rest = structure.segments()
-        self.traces, self.unused, self.params = traces, unused, params
+        held_back = held_back if held_back is not None else _subset(unused, np.zeros(unused.n_points, dtype=bool))
+        # the same frame-by-frame order as UnlabeledFrames.merged: each frame's unused locations first
+        order = np.argsort(np.concatenate([unused.frame_of_point(), held_back.frame_of_point()]), kind="stable")
+        self.is_held = np.concatenate([np.zeros(unused.n_points, bool), np.ones(held_back.n_points, bool)])[order]
+        self.traces, self.unused, self.params = traces, unused.merged(held_back), params
         self.positions = traces.positions.copy()
         self.provenance = traces.provenance.copy()
         self.present = self.provenance != Provenance.MISSING
         self.given_up = np.zeros(traces.provenance.shape, dtype=bool)
         self.given_up_frames: list[np.ndarray] = []  # frames and locations of the samples given up, in order
         self.given_up_positions: list[np.ndarray] = []
-        self.available = np.ones(unused.n_points, dtype=bool)
+        self.available = np.ones(self.unused.n_points, dtype=bool)
         self.on_rope = structure.rope_of_trace(traces.n_markers) >= 0
         self._pairs, self._limit = pairs, (1.0 + params.alpha) * rest
         self._incident = segments_of_traces(structure, traces.n_markers)
@@ -335,28 +354,33 @@ class _Switcher:
         """(3,) where ``col``'s samples at ``frame - 2`` and ``frame - 1`` carry it (eq. 3.1, s = 2)."""
         return 2.0 * self.positions[frame - 1, col] - self.positions[frame - 2, col]
 
-    def carried(self, frame: int, col: int, within: int = 4) -> np.ndarray:
-        """(3,) where the last two samples of ``col`` before ``frame``, both at most ``within`` frames back
-        (3.4.3's small gaps), carry it at constant velocity (eq. 3.1, s = 2); NaN without two."""
-        back = np.nonzero(self.present[max(frame - within, 0):frame, col])[0] + max(frame - within, 0)
+    def carried(self, frame: int, col: int, within: int = 4, since: int | None = None) -> np.ndarray:
+        """(3,) where the last two samples of ``col`` before ``since`` (default ``frame``), both at most
+        ``within`` frames before it (3.4.3's small gaps), carry it at ``frame`` at constant velocity
+        (eq. 3.1, s = 2); NaN without two."""
+        since = frame if since is None else since
+        back = np.nonzero(self.present[max(since - within, 0):since, col])[0] + max(since - within, 0)
         if len(back) < 2:
             return np.full(3, np.nan)
         a, b = back[-1], back[-2]
         return self.positions[a, col] + (frame - a) / (a - b) * (self.positions[a, col] - self.positions[b, col])
 
-    def continuation(self, frame: int, col: int, first: int, reach: float | None = None) -> list[int]:
+    def continuation(self, frame: int, col: int, first: int, reach: float | None = None,
+                     since: int | None = None) -> list[int]:
         """Unused locations that carry ``col`` on from ``frame``, starting with ``first``.
 
         Frame after frame, the location nearest the constant-velocity
         prediction (eq. 3.1, s = 2) within ``max_prediction_error`` and
         ``reach`` (default ``max_distance``, eq. 3.9) of the last one, or else
         the only location within ``whip_radius`` of the prediction, that
-        puts no segment over the limit (eq. 3.4).
+        puts no segment over the limit (eq. 3.4). The way starts from the
+        samples before ``since`` (default ``frame``; see :meth:`carried`).
         """
         params, locations = self.params, self.unused.positions
         reach = params.max_distance if reach is None else reach
-        chain, previous, before = [first], self.positions[frame - 1, col], self.positions[frame - 2, col]
-        point = locations[first]
+        since = frame if since is None else since
+        chain, point = [first], locations[first]
+        before, previous = self.carried(frame - 2, col, since=since), self.carried(frame - 1, col, since=since)
         for g in range(frame + 1, self.traces.n_frames):
             before, previous = previous, point
             predicted = 2.0 * previous - before  # eq. 3.1, s = 2
@@ -376,16 +400,21 @@ class _Switcher:
             point = locations[best]
         return chain
 
-    def longest_continuation(self, frame: int, col: int, radius: float, reach: float | None = None) -> list[int]:
-        """The longest :meth:`continuation` of ``col``'s samples before ``frame`` from a location within ``radius``
-        of their prediction that fits the rope."""
-        predicted, best = self.predicted(frame, col), []
-        for p in self.locations(frame):
-            if (self.available[p] and np.linalg.norm(self.unused.positions[p] - predicted) <= radius
-                    and self.fits(frame, col, self.unused.positions[p])):
-                chain = self.continuation(frame, col, p, reach)
-                best = chain if len(chain) > len(best) else best
-        return best
+    def longest_continuation(self, frame: int, col: int, radius: float, reach: float | None = None,
+                             hidden: int = 0) -> tuple[int, list[int]]:
+        """The longest :meth:`continuation` of ``col``'s samples before ``frame`` from a location within
+        ``radius`` of where they carry it that fits the rope, starting at ``frame`` or up to ``hidden``
+        frames later (the marker hidden meanwhile): (its first frame, its locations)."""
+        start, best = frame, []
+        for g in range(frame, min(frame + hidden + 1, self.traces.n_frames)):
+            predicted = self.carried(g, col, since=frame)
+            for p in self.locations(g):
+                if (self.available[p] and np.linalg.norm(self.unused.positions[p] - predicted) <= radius
+                        and self.fits(g, col, self.unused.positions[p])):
+                    chain = self.continuation(g, col, p, reach, since=frame)
+                    if len(chain) > len(best):
+                        start, best = g, chain
+        return start, best
 
     def switch(self, col: int, give_up: np.ndarray, rows: np.ndarray, chain: list[int]) -> None:
         """``col`` gives up its samples in frames ``give_up`` and takes the unused locations ``chain`` in frames ``rows``.
@@ -412,24 +441,28 @@ class _Switcher:
         for values in (self.positions, self.provenance, self.present):
             values[rows, a], values[rows, b] = values[rows, b].copy(), values[rows, a].copy()
 
-    def result(self) -> tuple[LabeledTraces, UnlabeledFrames, np.ndarray]:
-        """The traces, the unused locations not taken with the samples given up, and the (F, M) given-up mask."""
-        left = _subset(self.unused, self.available)
+    def result(self, held_back: UnlabeledFrames | None) -> Switched:
+        """The traces, the unused locations not taken with the samples given up, the held-back ones not taken
+        (None if ``held_back`` is), and the given-up mask."""
+        left = _subset(self.unused, self.available & ~self.is_held)
+        held_left = None if held_back is None else _subset(self.unused, self.available & self.is_held)
         if self.given_up_frames:
             frame = np.concatenate(self.given_up_frames)
             order = np.argsort(frame, kind="stable")
             counts = np.bincount(frame, minlength=self.unused.n_frames)
             left = left.merged(UnlabeledFrames(np.concatenate(self.given_up_positions)[order],
                                                np.concatenate([[0], np.cumsum(counts)]), self.unused.meta))
-        return self.traces.replace(positions=self.positions, provenance=self.provenance), left, self.given_up
+        return Switched(self.traces.replace(positions=self.positions, provenance=self.provenance), left, held_left,
+                        self.given_up)
 
 
-def _switcher(traces: LabeledTraces, unused: UnlabeledFrames | None, structure: RopeStructure,
-              params: UnusedParams) -> _Switcher | None:
+def _switcher(traces: LabeledTraces, unused: UnlabeledFrames | None, held_back: UnlabeledFrames | None,
+              structure: RopeStructure, params: UnusedParams) -> _Switcher | None:
     """A :class:`_Switcher`, or None where there is nothing to switch to or no rope segment to check."""
-    if unused is None or unused.n_points == 0 or not len(structure.segments()[0]):
+    n_locations = (0 if unused is None else unused.n_points) + (0 if held_back is None else held_back.n_points)
+    if unused is None or n_locations == 0 or not len(structure.segments()[0]):
         return None
-    return _Switcher(traces, unused, structure, params)
+    return _Switcher(traces, unused, held_back, structure, params)
 
 
 def _switch_to_unused_at_pass(switcher: _Switcher, tree: cKDTree, separation: float, col: int, start: int,
@@ -474,7 +507,7 @@ def _exchange_at_pass(switcher: _Switcher, col: int, start: int, end: int) -> bo
         chain = []
         if (all(switcher.fits(g, col, positions[g, col]) for g in rows if present[g, col])
                 and all(switcher.fits(g, other, positions[g, other]) for g in range(frame, end))):
-            chain = switcher.longest_continuation(end, other, params.max_prediction_error)
+            chain = switcher.longest_continuation(end, other, params.max_prediction_error)[1]
         if len(chain) >= params.min_fill_run and len(chain) >= (params.pass_gain - 1) * (end - frame):
             switcher.switch(other, np.zeros(0, dtype=np.int64), np.arange(end, end + len(chain)), chain)
             return True
@@ -487,7 +520,9 @@ def switch_at_passes(
     unused: UnlabeledFrames | None,
     structure: RopeStructure,
     params: UnusedParams = UnusedParams(),
-) -> tuple[LabeledTraces, UnlabeledFrames | None, np.ndarray]:
+    *,
+    held_back: UnlabeledFrames | None = None,
+) -> Switched:
     """Let a rope trace follow the marker it passed, where that carries it much further (3.4.2 with 3.4.4).
 
     Where two markers pass close, a tracker can go on with the wrong one:
@@ -515,20 +550,26 @@ def switch_at_passes(
       stretches and 3.4.2's stretch test sees no swap (dangling-ropes seeds
       20 and 55: 98.51 and 99.69 -> 100 %).
 
+    ``held_back`` locations (the consensus trackers' disputed ones, which
+    3.4.4 does not add back) may carry a trace on too: a continuation is
+    checked by velocity frame after frame, not guessed by nearest neighbour
+    as the trackers did (dangling-ropes seed 90).
+
     Returns
     -------
-    (LabeledTraces, UnlabeledFrames or None, (F, M) bool)
+    Switched
         The traces (new samples ``RECOVERED_UNUSED``), the locations still
-        unused with the samples the traces gave up (unused data again), and
-        where those samples were.
+        unused with the samples the traces gave up (unused data again), the
+        held-back locations not taken, and where the given-up samples were.
     """
-    switcher = _switcher(traces, unused, structure, params)
+    switcher = _switcher(traces, unused, held_back, structure, params)
     if switcher is None:
-        return traces, unused, np.zeros(traces.provenance.shape, dtype=bool)
+        return Switched(traces, unused, held_back, np.zeros(traces.provenance.shape, dtype=bool))
     positions, present = switcher.positions, switcher.present
     n_frames = traces.n_frames
     separation = 10.0 * params.max_distance + 1e3
-    tree = cKDTree(np.column_stack([unused.positions, unused.frame_of_point() * separation]))
+    locations = switcher.unused
+    tree = cKDTree(np.column_stack([locations.positions, locations.frame_of_point() * separation]))
 
     def refuted(end: int, col: int) -> bool:
         """The marker of ``col``'s run that stops at ``end`` is still there, and would stretch the rope."""
@@ -536,9 +577,9 @@ def switch_at_passes(
             return False
         predicted = switcher.predicted(end, col)
         there = [p for p in switcher.locations(end)
-                 if np.linalg.norm(unused.positions[p] - predicted) <= params.max_prediction_error
-                 and np.linalg.norm(unused.positions[p] - positions[end - 1, col]) <= params.max_distance]
-        return bool(there) and not any(switcher.fits(end, col, unused.positions[p]) for p in there)
+                 if np.linalg.norm(locations.positions[p] - predicted) <= params.max_prediction_error
+                 and np.linalg.norm(locations.positions[p] - positions[end - 1, col]) <= params.max_distance]
+        return bool(there) and not any(switcher.fits(end, col, locations.positions[p]) for p in there)
 
     # runs of three or more samples that stop before the session does, at frame `end`
     end_frame, end_column = np.nonzero(present[2:-1] & present[1:-2] & present[:-3] & ~present[3:]
@@ -549,7 +590,12 @@ def switch_at_passes(
         start = end - int(np.argmin(present[end - 1::-1, col])) if not present[:end, col].all() else 0
         if not _switch_to_unused_at_pass(switcher, tree, separation, col, start, end):
             _exchange_at_pass(switcher, col, start, end)
-    return switcher.result()
+    return switcher.result(held_back)
+
+
+# frames a marker may stay hidden after its trace was found again on another marker near its way (dangling-ropes
+# seed 90: 5); a constant-velocity path over the gap and these frames holds within max_prediction_error
+FOUND_AGAIN_HIDDEN = 6
 
 
 def switch_at_jumps(
@@ -557,7 +603,9 @@ def switch_at_jumps(
     unused: UnlabeledFrames | None,
     structure: RopeStructure,
     params: UnusedParams = UnusedParams(),
-) -> tuple[LabeledTraces, UnlabeledFrames | None, np.ndarray]:
+    *,
+    held_back: UnlabeledFrames | None = None,
+) -> Switched:
     """Split a rope trace where it jumps from one marker to another, where its marker goes on in the unused data.
 
     A marker does not jump: a sample more than ``min_jump`` from the
@@ -577,14 +625,24 @@ def switch_at_jumps(
     the later run's way back through the unused data instead gave up 21
     right samples).
 
+    A trace found again after a small gap on a sample near its way (within
+    ``min_jump``) may still be on another marker: where a continuation from
+    the samples before the gap (starting up to ``FOUND_AGAIN_HIDDEN`` frames
+    later, each location within ``max_prediction_error`` of the way) leaves
+    the found-again run's sample off that way and lasts at least as long as
+    the run, the trace gives up the run and takes the continuation
+    (dangling-ropes seed 90: a rope end found again 1.2 cm from its
+    prediction on the next rope's end, its own marker back 5 frames later
+    on its way; 99.57 -> 100 %).
+
     Returns
     -------
-    (LabeledTraces, UnlabeledFrames or None, (F, M) bool)
-        As :func:`switch_at_passes`.
+    Switched
+        As :func:`switch_at_passes`; ``held_back`` likewise.
     """
-    switcher = _switcher(traces, unused, structure, params)
+    switcher = _switcher(traces, unused, held_back, structure, params)
     if switcher is None:
-        return traces, unused, np.zeros(traces.provenance.shape, dtype=bool)
+        return Switched(traces, unused, held_back, np.zeros(traces.provenance.shape, dtype=bool))
     positions, present = switcher.positions, switcher.present
     # samples f - 2 .. f + 1 present, and the one at f far from where f - 2 and f - 1 carry the trace
     inside = present[:-3] & present[1:-2] & present[2:-1] & present[3:] & switcher.on_rope[None, :]
@@ -592,21 +650,37 @@ def switch_at_jumps(
     jump_frame = jump_frame + 2
     miss = np.linalg.norm(positions[jump_frame, jump_column] - 2.0 * positions[jump_frame - 1, jump_column]
                           + positions[jump_frame - 2, jump_column], axis=-1)
-    jump_frame, jump_column = jump_frame[miss > params.min_jump], jump_column[miss > params.min_jump]
+    jumps = [(frame, col, True) for frame, col in zip(jump_frame[miss > params.min_jump].tolist(),
+                                                       jump_column[miss > params.min_jump].tolist())]
+    # a trace found again after a small gap near where its last two samples carry it: a run to hold against
+    # the unused data on that way (found again farther off, it is the tracker's call: treating it as a jump
+    # cost dangling-ropes seeds 13, 26, 35, 57 and 95 up to 0.35 points)
+    found_frame, found_column = np.nonzero(~present[1:-2] & present[2:-1] & present[3:] & switcher.on_rope[None, :])
+    for frame, col in zip((found_frame + 2).tolist(), found_column.tolist()):
+        if np.linalg.norm(positions[frame, col] - switcher.carried(frame, col)) <= params.min_jump:  # False for NaN
+            jumps.append((frame, col, False))
+    jumps.sort()
     is_jump = np.zeros(present.shape, dtype=bool)
-    is_jump[jump_frame, jump_column] = True
-    for frame, col in zip(jump_frame.tolist(), jump_column.tolist()):
-        if not (present[frame - 1, col] and present[frame, col]):
+    for frame, col, jumped in jumps:
+        is_jump[frame, col] = jumped
+    for frame, col, jumped in jumps:
+        if not present[frame, col]:
             continue  # given up at an earlier jump
-        chain = switcher.longest_continuation(frame, col, params.whip_radius, reach=np.inf)
-        if len(chain) < params.min_fill_run:
-            continue
         # the run after the jump, up to a gap or the next jump
         later = present[frame:, col] & ~is_jump[frame:, col]
         later[0] = True
         length = int(np.argmin(later)) if not later.all() else len(later)
-        switcher.switch(col, frame + np.arange(length), frame + np.arange(len(chain)), chain)
-    return switcher.result()
+        if jumped:
+            start, chain = switcher.longest_continuation(frame, col, params.whip_radius, reach=np.inf)
+        else:  # the way on stays within the prediction gate where the run leaves it, and outlasts the run
+            start, chain = switcher.longest_continuation(frame, col, params.max_prediction_error, reach=np.inf,
+                                                         hidden=FOUND_AGAIN_HIDDEN)
+            off_way = np.linalg.norm(positions[start, col] - switcher.carried(start, col, since=frame))
+            if not (present[start, col] and off_way > params.max_prediction_error) or len(chain) < length:
+                continue
+        if len(chain) >= params.min_fill_run:
+            switcher.switch(col, frame + np.arange(length), start + np.arange(len(chain)), chain)
+    return switcher.result(held_back)
 
 
 def hand_over_bridging_runs(

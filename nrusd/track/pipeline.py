@@ -373,8 +373,9 @@ def repair_ropes(
     params : RopeParams
         Its ``track`` part only sets the radius of the noise check.
     held_back : UnlabeledFrames, optional
-        Locations not offered (the consensus trackers' disputed ones) but
-        counted in the noise check and kept in the result's unused data.
+        Locations not added back by 3.4.4 (the consensus trackers' disputed
+        ones) but open to the switches, counted in the noise check and kept
+        in the result's unused data.
 
     Returns
     -------
@@ -394,10 +395,12 @@ def repair_ropes(
         traces, n_bridged = hand_over_bridging_runs(traces, structure, params.unused)
         switched_traces = {}
         for name, switch in (("switched_at_passes", switch_at_passes), ("switched_at_jumps", switch_at_jumps)):
-            switched, unused, _ = switch(traces, unused, structure, params.unused)  # given-up samples are unused again
-            same = (switched.positions == traces.positions) | (np.isnan(switched.positions) & np.isnan(traces.positions))
+            # given-up samples are unused data again; held-back locations may be taken by velocity
+            switched = switch(traces, unused, structure, params.unused, held_back=held_back)
+            same = ((switched.traces.positions == traces.positions)
+                    | (np.isnan(switched.traces.positions) & np.isnan(traces.positions)))
             switched_traces[name] = int((~same.all(axis=(0, 2))).sum())  # traces changed
-            traces = switched
+            traces, unused, held_back = switched.traces, switched.unused, switched.held_back
         n_before = unused.n_points
         traces, unused = add_unused(traces, unused, structure, params.unused, estimate=estimate)
         kept = traces
