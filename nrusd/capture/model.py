@@ -169,6 +169,10 @@ class UnlabeledFrames:
             labels=None if self.labels is None else self.labels[lo:hi],
         )
 
+    def merge_order(self, other: UnlabeledFrames) -> np.ndarray:
+        """(P + Q,) int: where :meth:`merged` takes each of its locations from this capture's then ``other``'s."""
+        return np.argsort(np.concatenate([self.frame_of_point(), other.frame_of_point()]), kind="stable")
+
     def merged(self, other: UnlabeledFrames) -> UnlabeledFrames:
         """The locations of this capture and ``other`` (same frames) together, frame by frame, this one's first.
 
@@ -176,10 +180,9 @@ class UnlabeledFrames:
         """
         if other.n_points == 0:
             return self
-        frame = np.concatenate([self.frame_of_point(), other.frame_of_point()])
-        order = np.argsort(frame, kind="stable")
+        order = self.merge_order(other)
         labels = None if self.labels is None or other.labels is None else np.concatenate([self.labels, other.labels])[order]
-        counts = np.bincount(frame, minlength=self.n_frames)
+        counts = self.counts + np.bincount(other.frame_of_point(), minlength=self.n_frames)
         return UnlabeledFrames(np.concatenate([self.positions, other.positions])[order],
                                np.concatenate([[0], np.cumsum(counts)]), self.meta, labels=labels)
 

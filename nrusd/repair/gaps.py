@@ -890,8 +890,8 @@ class _GapFiller:
         p = self.positions
         rows = slice(gap.start, gap.stop)
         if sides:
-            centre = p[:, sides].mean(axis=1)
-            self.write(rows, gap.column, centre[rows] + (p[known, gap.column] - centre[known]), Provenance.EXTRAPOLATED)
+            offset = p[known, gap.column] - p[known, sides].mean(axis=0)
+            self.write(rows, gap.column, p[rows][:, sides].mean(axis=1) + offset, Provenance.EXTRAPOLATED)
         else:
             self.write(rows, gap.column, p[known, gap.column], Provenance.EXTRAPOLATED)
 

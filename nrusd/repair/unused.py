@@ -328,9 +328,8 @@ class _Switcher:
                  structure: RopeStructure, params: UnusedParams):
         pairs, rest = structure.segments()
         held_back = held_back if held_back is not None else _subset(unused, np.zeros(unused.n_points, dtype=bool))
-        # the same frame-by-frame order as UnlabeledFrames.merged: each frame's unused locations first
-        order = np.argsort(np.concatenate([unused.frame_of_point(), held_back.frame_of_point()]), kind="stable")
-        self.is_held = np.concatenate([np.zeros(unused.n_points, bool), np.ones(held_back.n_points, bool)])[order]
+        self.is_held = np.concatenate([np.zeros(unused.n_points, bool),
+                                       np.ones(held_back.n_points, bool)])[unused.merge_order(held_back)]
         self.traces, self.unused, self.params = traces, unused.merged(held_back), params
         self.positions = traces.positions.copy()
         self.provenance = traces.provenance.copy()
