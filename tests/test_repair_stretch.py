@@ -7,6 +7,7 @@ import pytest
 from nrusd.capture.model import CaptureMeta, LabeledTraces
 from nrusd.errors import ParameterError
 from nrusd.repair.stretch import (
+    RopeReach,
     check_alpha,
     is_stretched,
     segment_lengths,
@@ -68,6 +69,23 @@ def test_segments_of_traces_lists_one_or_two_segments():
     structure = RopeStructure((np.array([3, 1, 0]), np.array([2])), (np.array([0.1, 0.1]), np.zeros(0)))
     incident = segments_of_traces(structure, 5)
     assert [sorted(s.tolist()) for s in incident] == [[1], [0, 1], [], [0], []]
+
+
+def test_a_marker_must_lie_within_reach_of_its_nearest_present_rope_mates():
+    # a rope 0-1-2-3 hanging 0.2 m apart, one frame; reach over two segments: 2 x 1.12 x 0.2 = 0.448 m
+    structure = RopeStructure((np.arange(4),), (np.full(3, 0.2),))
+    reach = RopeReach(structure, 5, alpha=0.12)
+    positions = np.zeros((2, 5, 3))
+    positions[:, :4, 1] = [2.0, 1.8, 1.6, 1.4]
+    positions[0, 2] = np.nan  # marker 2 missing in frame 0: marker 3 is checked against marker 1
+    near, far = np.array([0.0, 1.8 - 0.447, 0.0]), np.array([0.0, 1.8 - 0.449, 0.0])
+    assert reach.fits(positions, 0, 3, near) and not reach.fits(positions, 0, 3, far)
+    assert reach.fits(positions, 0, 4, far)  # a trace on no rope has nothing to reach
+    assert not reach.fits(positions, 1, 3, near)  # marker 2 present: its own segment (0.247 m) is stretched
+    positions[:, 3] = far
+    out = reach.out_of_reach(positions)
+    # frame 0: 1 and 3 are too far apart across missing 2; frame 1: only a segment stretches (3.4.2's business)
+    np.testing.assert_array_equal(out, [[False, True, False, True, False], [False] * 5])
 
 
 @pytest.mark.parametrize("alpha", [0.0, 1.0, float("nan"), -0.1])

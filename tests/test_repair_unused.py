@@ -246,6 +246,61 @@ def test_no_switch_where_the_run_just_ends_or_the_other_way_is_no_longer():
     assert not given_up.any()
 
 
+def _out_of_reach_scene(end_seen_until: int, end_hidden: tuple[int, ...] = ()):
+    """A rope end whose trace took a passing marker at frame 40 and keeps it to frame 80, its rope's middle missing.
+
+    Four markers hang 0.2 m apart; the third is missing from frame 30, so
+    no segment of the end can stretch. The end drifts 1 mm per frame along
+    x; the passing marker starts where the end is at frame 40 and moves 1 cm
+    per frame the other way, out of the end's reach from the second marker
+    (2 x 1.12 x 0.2 m) from frame 65. The end's own locations are unused
+    from frame 40 to ``end_seen_until``, but in the frames ``end_hidden``.
+    Returns (traces, unused, structure, the end's true path (F, 3)).
+    """
+    n_frames, t = 100, np.arange(100)
+    meta = CaptureMeta(rate=100.0, source_format="synthetic")
+    true_end = np.column_stack([0.001 * t, np.full(n_frames, 1.4), np.zeros(n_frames)])
+    passing = true_end[40] + np.column_stack([-0.01 * (t - 40), np.zeros(n_frames), np.zeros(n_frames)])
+    positions = np.zeros((n_frames, 4, 3))
+    positions[:, 0, 1], positions[:, 1, 1], positions[:, 2, 1] = 2.0, 1.8, 1.6
+    positions[30:, 2] = np.nan
+    positions[:, 3] = true_end
+    positions[40:80, 3] = passing[40:80]
+    positions[80:, 3] = np.nan
+    structure = RopeStructure((np.arange(4),), (np.array([0.2, 0.2, 0.2]),))
+    points = {f: [true_end[f]] for f in range(40, end_seen_until) if f not in end_hidden}
+    return LabeledTraces.from_positions(positions, meta), cloud(n_frames, points, meta), structure, true_end
+
+
+def test_a_run_out_of_its_ropes_reach_is_switched_at_the_pass_to_a_way_that_fits():
+    traces, unused, structure, true_end = _out_of_reach_scene(end_seen_until=100)
+    switched, left, _, given_up = switch_at_passes(traces, unused, structure)
+    np.testing.assert_array_equal(switched.positions[40:, 3], true_end[40:])
+    assert given_up[40:80, 3].all() and given_up.sum() == 40  # the passing marker's whole run is unused data again
+    assert left.n_points == 40
+    np.testing.assert_array_equal(switched.positions[:40], traces.positions[:40])
+
+
+def test_a_way_through_the_unused_data_goes_on_across_frames_its_marker_is_hidden():
+    traces, unused, structure, true_end = _out_of_reach_scene(end_seen_until=100, end_hidden=(50, 51))
+    switched, _, _, given_up = switch_at_passes(traces, unused, structure)
+    assert given_up[40:80, 3].all()
+    np.testing.assert_array_equal(switched.positions[[*range(40, 50), *range(52, 100)], 3],
+                                  true_end[[*range(40, 50), *range(52, 100)]])
+    assert (switched.provenance[50:52, 3] == Provenance.MISSING).all()  # a gap for 3.4.3, not a guess
+    # hidden longer than CONTINUATION_HIDDEN frames, the way stops there: too short to replace the run
+    traces, unused, structure, _ = _out_of_reach_scene(end_seen_until=100, end_hidden=(50, 51, 52))
+    assert not switch_at_passes(traces, unused, structure).given_up.any()
+
+
+def test_no_switch_where_the_way_through_the_unused_data_ends_before_the_run_leaves_reach():
+    # the end hidden from frame 66: its way does not carry on past frame 65 for min_fill_run frames
+    traces, unused, structure, _ = _out_of_reach_scene(end_seen_until=66)
+    switched, left, _, given_up = switch_at_passes(traces, unused, structure)
+    assert not given_up.any() and left.n_points == unused.n_points
+    np.testing.assert_array_equal(switched.positions, traces.positions)
+
+
 def _jumping_end_scene(other_seen_before: int):
     """A rope end whose trace jumps at frame 41 to another marker by the rope's middle (a fold), for 40 frames.
 

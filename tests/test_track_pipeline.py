@@ -109,11 +109,14 @@ def test_the_bridged_consensus_labeling_disputes_a_latch_onto_a_lost_marker():
     # a trace of the next rope take that marker when they pass close, and no segment stretches
     scene = make_scene("dangling-ropes", seed=14, duration=10.0)
     track = TrackParams(stationary_seconds=scene.stationary_frames / scene.rate)
-    accuracy = {}
+    chain, tracker = {}, {}
     for bridge in (True, False):
         params = RopeParams(track=dataclasses.replace(track, consensus_bridge=bridge), gaps=GapParams(method="midpoint"))
-        accuracy[bridge] = reconstruct_ropes(scene.frames, params).report["labeling"]["accuracy"]
-    assert accuracy[True] >= 0.999 and accuracy[False] < 0.99
+        report = reconstruct_ropes(scene.frames, params).report
+        chain[bridge], tracker[bridge] = report["labeling"]["accuracy"], report["labeling_tracker"]["accuracy"]
+    assert tracker[True] >= 0.999 and tracker[False] < 0.99
+    # repair takes back part of the latch (the switches: 98.2 -> 99.3 %), not all of it
+    assert chain[True] >= 0.999 and chain[False] < chain[True]
 
 
 def test_rope_traces_swapped_where_two_ropes_touch_are_exchanged_back():

@@ -84,6 +84,60 @@ def segments_of_traces(structure: RopeStructure, n_markers: int) -> list[np.ndar
     return [np.asarray(s, dtype=np.int64) for s in incident]
 
 
+class RopeReach:
+    """Eq. 3.4 along a rope: a marker lies within the sum of its segments' limits of every other marker.
+
+    A rope does not stretch (3.4.2), so a location for trace ``k`` can be no
+    farther from rope mate ``j`` than ``(1 + alpha)`` times the rest lengths
+    between them; with the neighbours in between missing, the segment test
+    alone has nothing to veto with.
+    """
+
+    def __init__(self, structure: RopeStructure, n_markers: int, alpha: float):
+        check_alpha(alpha)
+        self.ropes = structure.ropes
+        self.rope_of = structure.rope_of_trace(n_markers)
+        self.index_of = np.full(n_markers, -1, dtype=np.int64)
+        for rope in structure.ropes:
+            self.index_of[rope] = np.arange(len(rope))
+        # (K_r + 1,) metres: the farthest marker k may be from marker 0 along rope r
+        self.reach = [np.concatenate([[0.0], np.cumsum((1.0 + alpha) * rest)]) for rest in structure.rest_lengths]
+
+    def fits(self, positions: np.ndarray, frame: int, column: int, point: np.ndarray) -> bool:
+        """Whether ``point (3,)`` as ``column``'s sample in ``frame`` is within reach of the nearest present
+        rope mate on either side in ``positions (F, M, 3)`` (NaN for a gap)."""
+        rope_index = self.rope_of[column]
+        if rope_index < 0:
+            return True
+        rope, reach, k = self.ropes[rope_index], self.reach[rope_index], self.index_of[column]
+        row = positions[frame]
+        for step in (-1, 1):
+            j = k + step
+            while 0 <= j < len(rope) and row[rope[j], 0] != row[rope[j], 0]:  # NaN: missing, look further
+                j += step
+            if 0 <= j < len(rope):
+                offset = point - row[rope[j]]
+                if offset @ offset > (reach[k] - reach[j]) ** 2:
+                    return False
+        return True
+
+    def out_of_reach(self, positions: np.ndarray) -> np.ndarray:
+        """(F, M) bool: samples of ``positions (F, M, 3)`` farther from a rope mate than its reach, where
+        every marker between the two is missing (a segment's own stretch, eq. 3.4, is 3.4.2's to judge)."""
+        present = ~np.isnan(positions[..., 0])
+        out = np.zeros(present.shape, dtype=bool)
+        for rope, reach in zip(self.ropes, self.reach):
+            for j in range(len(rope) - 2):
+                between_missing = ~present[:, rope[j + 1]]
+                for k in range(j + 2, len(rope)):
+                    both = present[:, rope[j]] & present[:, rope[k]] & between_missing
+                    distance = np.linalg.norm(positions[both, rope[j]] - positions[both, rope[k]], axis=-1)
+                    rows = np.nonzero(both)[0][distance > reach[k] - reach[j]]
+                    out[rows, rope[j]] = out[rows, rope[k]] = True
+                    between_missing &= ~present[:, rope[k]]
+        return out
+
+
 def limit_stretch(positions: np.ndarray, movable: np.ndarray, structure: RopeStructure, max_stretch: float,
                   max_sweeps: int = 200) -> None:
     """Pull ``movable`` samples in so no rope segment is longer than ``(1 + max_stretch)`` x rest (eq. 3.4), in place.

@@ -6,7 +6,12 @@ or next frame: the unused location nearest that sample (eq. 3.9) fills the
 gap frame if it is within ``max_distance``, lies within ``max_prediction_error``
 of where the trace's own velocity over its last two samples carries it (eq.
 3.1, s = 2), and puts no rope segment of the trace over the stretch limit
-(eq. 3.4). A location goes to the gap end it is nearest to, each location once.
+(eq. 3.4) -- nor itself out of reach of the nearest rope mates present on
+either side, the limits of the segments between summed
+(:class:`~nrusd.repair.stretch.RopeReach`): with a neighbour missing, a
+segment test alone has nothing to veto with (dangling-ropes seed 74: a
+39-frame run of the next rope's marker, 36 -> 27 stretched segment-frames).
+A location goes to the gap end it is nearest to, each location once.
 Rounds repeat until nothing more is added; the locations used leave the
 unused set and get ``Provenance.RECOVERED_UNUSED``.
 
@@ -47,7 +52,7 @@ from scipy.spatial import cKDTree
 from nrusd.capture.model import LabeledTraces, Provenance, UnlabeledFrames
 from nrusd.errors import CaptureContentError, ParameterError, require
 from nrusd.repair.gaps import find_gaps
-from nrusd.repair.stretch import check_alpha, segments_of_traces
+from nrusd.repair.stretch import RopeReach, check_alpha
 from nrusd.rope.structure import RopeStructure
 
 
@@ -137,16 +142,6 @@ def _prediction_error(positions: np.ndarray, frames: np.ndarray, columns: np.nda
     error = np.linalg.norm(candidates - predicted, axis=-1)
     error[np.abs(2 * references - frames - before) > 0] = np.nan
     return error
-
-
-def _fits(positions: np.ndarray, incident: list[np.ndarray], pairs: np.ndarray, limit: np.ndarray,
-          frame: int, column: int, point: np.ndarray) -> bool:
-    """Whether ``point`` as ``column``'s sample in ``frame`` leaves its segments to present neighbours within ``limit``."""
-    for s in incident[column]:
-        other = pairs[s, 1] if pairs[s, 0] == column else pairs[s, 0]
-        if not np.isnan(positions[frame, other, 0]) and np.linalg.norm(point - positions[frame, other]) > limit[s]:
-            return False  # eq. 3.4 (corrected): would stretch a segment
-    return True
 
 
 def _along_fill(positions: np.ndarray, estimate: np.ndarray, locations: np.ndarray, location_frames: np.ndarray,
@@ -243,13 +238,10 @@ def add_unused(
     positions = traces.positions.copy()
     provenance = traces.provenance.copy()
     pairs, rest = structure.segments()
-    incident = segments_of_traces(structure, traces.n_markers)
+    reach = RopeReach(structure, traces.n_markers, params.alpha)
     available = np.ones(unused.n_points, bool)
     offsets = unused.frame_offsets
     limit = (1.0 + params.alpha) * rest
-
-    def fits(frame: int, column: int, point: np.ndarray) -> bool:
-        return _fits(positions, incident, pairs, limit, frame, column, point)
 
     # Only the first round looks at every gap end. An end that is not filled in a round never is later:
     # its candidates only lose locations to other ends, its prediction only gains a sample to go by,
@@ -284,7 +276,7 @@ def add_unused(
             frame, column, p = int(frames[slot[index]]), int(columns[slot[index]]), int(point[index])
             if not available[p] or present[frame, column]:
                 continue
-            if fits(frame, column, unused.positions[p]):
+            if reach.fits(positions, frame, column, unused.positions[p]):
                 positions[frame, column] = unused.positions[p]
                 provenance[frame, column] = Provenance.RECOVERED_UNUSED
                 present[frame, column] = True
@@ -317,6 +309,14 @@ class Switched(NamedTuple):
     given_up: np.ndarray  # (F, M) bool: where the given-up samples were
 
 
+# frames a continuation at a pass may go on across, the marker hidden (dangling-ropes seed 61: a way whipped onto
+# the next rope's end while its own was hidden for 2 frames, 99.85 -> 99.99 %); 3.4.3's small gaps are under 5
+# frames, but a constant-velocity way over more drifts beyond max_prediction_error where ropes swing. Not for
+# the ways of switch_at_jumps: a way across hidden frames outlasted a found-again run on the rope's next marker
+# (dangling-ropes seed 9: 99.78 -> 98.00 %)
+CONTINUATION_HIDDEN = 2
+
+
 class _Switcher:
     """Rope traces and the unused data they may switch to, with their eq. 3.4 and eq. 3.1 checks (3.4.2 with 3.4.4).
 
@@ -326,7 +326,6 @@ class _Switcher:
 
     def __init__(self, traces: LabeledTraces, unused: UnlabeledFrames, held_back: UnlabeledFrames | None,
                  structure: RopeStructure, params: UnusedParams):
-        pairs, rest = structure.segments()
         held_back = held_back if held_back is not None else _subset(unused, np.zeros(unused.n_points, dtype=bool))
         self.is_held = np.concatenate([np.zeros(unused.n_points, bool),
                                        np.ones(held_back.n_points, bool)])[unused.merge_order(held_back)]
@@ -339,11 +338,10 @@ class _Switcher:
         self.given_up_positions: list[np.ndarray] = []
         self.available = np.ones(self.unused.n_points, dtype=bool)
         self.on_rope = structure.rope_of_trace(traces.n_markers) >= 0
-        self._pairs, self._limit = pairs, (1.0 + params.alpha) * rest
-        self._incident = segments_of_traces(structure, traces.n_markers)
+        self.reach = RopeReach(structure, traces.n_markers, params.alpha)
 
     def fits(self, frame: int, col: int, point: np.ndarray) -> bool:
-        return _fits(self.positions, self._incident, self._pairs, self._limit, frame, col, point)
+        return self.reach.fits(self.positions, frame, col, point)
 
     def locations(self, frame: int) -> range:
         """Indices of the unused locations in ``frame``."""
@@ -365,52 +363,66 @@ class _Switcher:
         return self.positions[a, col] + (frame - a) / (a - b) * (self.positions[a, col] - self.positions[b, col])
 
     def continuation(self, frame: int, col: int, first: int, reach: float | None = None,
-                     since: int | None = None) -> list[int]:
-        """Unused locations that carry ``col`` on from ``frame``, starting with ``first``.
+                     since: int | None = None, across_hidden: int = 0) -> list[int]:
+        """Unused locations that carry ``col`` on from ``frame``, starting with ``first``; -1 where it is hidden.
 
         Frame after frame, the location nearest the constant-velocity
         prediction (eq. 3.1, s = 2) within ``max_prediction_error`` and
-        ``reach`` (default ``max_distance``, eq. 3.9) of the last one, or else
-        the only location within ``whip_radius`` of the prediction, that
-        puts no segment over the limit (eq. 3.4). The way starts from the
-        samples before ``since`` (default ``frame``; see :meth:`carried`).
+        ``reach`` (default ``max_distance``, eq. 3.9) of the last one; or
+        else, the marker hidden for up to ``across_hidden`` frames, such a location
+        after them (prediction and reach carried over the hidden frames); or
+        else the only location within ``whip_radius`` of the prediction.
+        Each puts no segment over the limit (eq. 3.4). The way starts from
+        the samples before ``since`` (default ``frame``; see :meth:`carried`).
         """
         params, locations = self.params, self.unused.positions
         reach = params.max_distance if reach is None else reach
         since = frame if since is None else since
         chain, point = [first], locations[first]
-        before, previous = self.carried(frame - 2, col, since=since), self.carried(frame - 1, col, since=since)
-        for g in range(frame + 1, self.traces.n_frames):
-            before, previous = previous, point
-            predicted = 2.0 * previous - before  # eq. 3.1, s = 2
-            best, best_error = -1, params.max_prediction_error
-            for p in self.locations(g):
-                error = np.linalg.norm(locations[p] - predicted)
-                if (self.available[p] and error <= best_error and np.linalg.norm(locations[p] - previous) <= reach
-                        and self.fits(g, col, locations[p])):
-                    best, best_error = p, error
+        velocity = point - self.carried(frame - 1, col, since=since)  # per frame
+        g, n_frames = frame + 1, self.traces.n_frames
+        while g < n_frames:
+            lead, best = 1, self._on_way(g, col, point + velocity, point, reach)
+            while best < 0 and lead <= across_hidden and g + lead < n_frames:
+                lead += 1  # hidden at g .. g + lead - 2
+                best = self._on_way(g + lead - 1, col, point + lead * velocity, point, lead * reach)
             if best < 0:  # a whip: the velocity changes faster than the gate, but only one location is near
-                near = [p for p in self.locations(g) if np.linalg.norm(locations[p] - predicted) <= params.whip_radius]
+                lead = 1
+                near = [p for p in self.locations(g) if np.linalg.norm(locations[p] - point - velocity) <= params.whip_radius]
                 if len(near) == 1 and self.available[near[0]] and self.fits(g, col, locations[near[0]]):
                     best = near[0]
             if best < 0:
                 break
-            chain.append(best)
+            chain += [-1] * (lead - 1) + [best]
+            velocity = (locations[best] - point) / lead
             point = locations[best]
+            g += lead
         return chain
 
+    def _on_way(self, g: int, col: int, predicted: np.ndarray, previous: np.ndarray, reach: float) -> int:
+        """The available location in frame ``g`` nearest ``predicted`` within ``max_prediction_error``, within
+        ``reach`` of ``previous`` and fitting the rope (eq. 3.4); -1 if none."""
+        locations = self.unused.positions
+        best, best_error = -1, self.params.max_prediction_error
+        for p in self.locations(g):
+            error = np.linalg.norm(locations[p] - predicted)
+            if (self.available[p] and error <= best_error and np.linalg.norm(locations[p] - previous) <= reach
+                    and self.fits(g, col, locations[p])):
+                best, best_error = p, error
+        return best
+
     def longest_continuation(self, frame: int, col: int, radius: float, reach: float | None = None,
-                             hidden: int = 0) -> tuple[int, list[int]]:
-        """The longest :meth:`continuation` of ``col``'s samples before ``frame`` from a location within
-        ``radius`` of where they carry it that fits the rope, starting at ``frame`` or up to ``hidden``
-        frames later (the marker hidden meanwhile): (its first frame, its locations)."""
+                             hidden: int = 0, across_hidden: int = 0) -> tuple[int, list[int]]:
+        """The longest :meth:`continuation` (``across_hidden`` passed on) of ``col``'s samples before ``frame``
+        from a location within ``radius`` of where they carry it that fits the rope, starting at ``frame`` or
+        up to ``hidden`` frames later (the marker hidden meanwhile): (its first frame, its locations)."""
         start, best = frame, []
         for g in range(frame, min(frame + hidden + 1, self.traces.n_frames)):
             predicted = self.carried(g, col, since=frame)
             for p in self.locations(g):
                 if (self.available[p] and np.linalg.norm(self.unused.positions[p] - predicted) <= radius
                         and self.fits(g, col, self.unused.positions[p])):
-                    chain = self.continuation(g, col, p, reach, since=frame)
+                    chain = self.continuation(g, col, p, reach, since=frame, across_hidden=across_hidden)
                     if len(chain) > len(best):
                         start, best = g, chain
         return start, best
@@ -420,9 +432,11 @@ class _Switcher:
 
         The chain stops short of a sample of ``col`` that it does not give up.
         """
+        chain = np.asarray(chain, dtype=np.int64)
         free = ~self.present[rows, col] | np.isin(rows, give_up)
         if not free.all():
             rows, chain = rows[:np.argmin(free)], chain[:np.argmin(free)]
+        rows, chain = rows[chain >= 0], chain[chain >= 0]  # the marker hidden: a gap
         give_up = give_up[self.present[give_up, col]]
         self.given_up[give_up, col] = True
         self.given_up_frames.append(give_up)
@@ -465,10 +479,16 @@ def _switcher(traces: LabeledTraces, unused: UnlabeledFrames | None, held_back: 
 
 
 def _switch_to_unused_at_pass(switcher: _Switcher, tree: cKDTree, separation: float, col: int, start: int,
-                              end: int) -> bool:
-    """:func:`switch_at_passes` through an unused location the run of ``col`` from ``start`` to ``end`` passed."""
+                              end: int, stop: int | None = None) -> bool:
+    """:func:`switch_at_passes` through an unused location the run of ``col`` from ``start`` to ``end`` passed.
+
+    With ``stop``, the run is out of its rope's reach at ``end`` and goes on to
+    ``stop``: a continuation that carries on ``min_fill_run`` frames past
+    ``end`` (fitting the rope there, where the run did not) replaces it up to ``stop``.
+    """
     params, positions = switcher.params, switcher.positions
     frames = np.arange(max(start, 2), end)
+    frames = frames[switcher.present[frames, col]]
     passes = tree.query_ball_point(np.column_stack([positions[frames, col], frames * separation]),
                                    params.min_pass_distance)
     for frame, near in zip(frames.tolist(), passes):
@@ -478,9 +498,11 @@ def _switch_to_unused_at_pass(switcher: _Switcher, tree: cKDTree, separation: fl
             if not (switcher.available[first] and np.linalg.norm(point - predicted) <= params.max_prediction_error
                     and switcher.fits(frame, col, point)):
                 continue
-            chain = switcher.continuation(frame, col, first)
-            if len(chain) >= params.pass_gain * (end - frame) and len(chain) >= end - frame + params.min_fill_run:
-                switcher.switch(col, np.arange(frame, end), np.arange(frame, frame + len(chain)), chain)
+            chain = switcher.continuation(frame, col, first, across_hidden=CONTINUATION_HIDDEN)
+            outlasts = len(chain) >= end - frame + params.min_fill_run
+            if outlasts and (stop is not None or len(chain) >= params.pass_gain * (end - frame)):
+                switcher.switch(col, np.arange(frame, end if stop is None else stop),
+                                np.arange(frame, frame + len(chain)), chain)
                 return True
     return False
 
@@ -506,12 +528,22 @@ def _exchange_at_pass(switcher: _Switcher, col: int, start: int, end: int) -> bo
         chain = []
         if (all(switcher.fits(g, col, positions[g, col]) for g in rows if present[g, col])
                 and all(switcher.fits(g, other, positions[g, other]) for g in range(frame, end))):
-            chain = switcher.longest_continuation(end, other, params.max_prediction_error)[1]
+            chain = switcher.longest_continuation(end, other, params.max_prediction_error,
+                                                  across_hidden=CONTINUATION_HIDDEN)[1]
         if len(chain) >= params.min_fill_run and len(chain) >= (params.pass_gain - 1) * (end - frame):
             switcher.switch(other, np.zeros(0, dtype=np.int64), np.arange(end, end + len(chain)), chain)
             return True
         switcher.exchange(col, other, rows)  # undone
     return False
+
+
+def _runs_across_small_gaps(present: np.ndarray, small_gap: int = 4) -> list[tuple[int, int]]:
+    """(start, stop) of the runs of ``present (F,)``, joined across gaps of up to ``small_gap`` frames (3.4.3's small gaps)."""
+    frames = np.nonzero(present)[0]
+    if not len(frames):
+        return []
+    breaks = np.nonzero(np.diff(frames) > small_gap + 1)[0]
+    return list(zip(frames[np.concatenate([[0], breaks + 1])].tolist(), (frames[np.concatenate([breaks, [-1]])] + 1).tolist()))
 
 
 def switch_at_passes(
@@ -535,7 +567,8 @@ def switch_at_passes(
     - at a frame ``f`` where an unused location lies within
       ``min_pass_distance`` of the trace's sample, the trace's continuation
       through the unused data from that location
-      (:meth:`_Switcher.continuation`) replaces its run from ``f`` if it
+      (:meth:`_Switcher.continuation`, across up to ``CONTINUATION_HIDDEN``
+      frames its marker is hidden) replaces its run from ``f`` if it
       lasts at least ``pass_gain`` times as long and ``min_fill_run``
       frames longer;
     - else, at the frame ``f`` where another rope trace's sample lies
@@ -544,10 +577,20 @@ def switch_at_passes(
       samples may lie up to 4 frames back), the two exchange their samples from ``f`` up to where the
       trace is found again (3.4.2's swap), if every exchanged sample fits
       its new rope (eq. 3.4) and the other trace then goes on from ``end``
-      through the unused data for ``min_fill_run`` frames, and ``pass_gain
-      - 1`` times the exchanged run. Where the two ropes touch, no segment
+      through the unused data (across hidden frames likewise) for
+      ``min_fill_run`` frames, and ``pass_gain - 1`` times the exchanged run. Where the two ropes touch, no segment
       stretches and 3.4.2's stretch test sees no swap (dangling-ropes seeds
       20 and 55: 98.51 and 99.69 -> 100 %).
+
+    A run that goes on, but leaves its rope's reach where the markers
+    between are missing (:meth:`RopeReach.out_of_reach`), is refuted there
+    too: at a pass before that frame, a continuation through the unused data
+    that carries on ``min_fill_run`` frames past it -- fitting the rope
+    where the run did not -- replaces the run up to its end (runs joined
+    across gaps of up to 4 frames). Its run need not end: the wrong marker
+    may stay in view (dangling-ropes seed 74: a rope end on the next rope's
+    marker for 263 frames, its own marker unused; 98.42 -> 99.83 %, 27 -> 0
+    stretched segment-frames).
 
     ``held_back`` locations (the consensus trackers' disputed ones, which
     3.4.4 does not add back) may carry a trace on too: a continuation is
@@ -589,6 +632,12 @@ def switch_at_passes(
         start = end - int(np.argmin(present[end - 1::-1, col])) if not present[:end, col].all() else 0
         if not _switch_to_unused_at_pass(switcher, tree, separation, col, start, end):
             _exchange_at_pass(switcher, col, start, end)
+    out_of_reach = switcher.reach.out_of_reach(positions) & switcher.on_rope[None, :]
+    for col in np.nonzero(out_of_reach.any(axis=0))[0].tolist():
+        for start, stop in _runs_across_small_gaps(present[:, col]):
+            refuted_at = start + np.nonzero(out_of_reach[start:stop, col])[0]
+            if len(refuted_at) and not switcher.reach.fits(positions, refuted_at[0], col, positions[refuted_at[0], col]):
+                _switch_to_unused_at_pass(switcher, tree, separation, col, start, int(refuted_at[0]), stop)
     return switcher.result(held_back)
 
 
