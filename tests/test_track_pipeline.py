@@ -36,6 +36,27 @@ def test_chain_fills_every_rope_sample_and_keeps_every_location():
     assert np.median(error[synthesized]) < 0.03
 
 
+def test_a_glint_that_shines_through_the_end_of_the_prefix_is_unused_data_not_a_rope():
+    from nrusd.capture.model import UnlabeledFrames
+
+    frames, _, ropes = swinging_ropes(3, 3.0)
+    # a fixed spot 0.5 m beside the ropes shining from 0.6 s (half the 1 s prefix) into the first frame of motion
+    spot = frames.positions.max(axis=0) + 0.5
+    shining = range(60, 101)
+    chunks = [frames.positions[frames.frame_offsets[f]:frames.frame_offsets[f + 1]] for f in range(frames.n_frames)]
+    chunks = [np.vstack([c, spot]) if f in shining else c for f, c in enumerate(chunks)]
+    labels = [frames.labels[frames.frame_offsets[f]:frames.frame_offsets[f + 1]] for f in range(frames.n_frames)]
+    labels = [np.append(l, -1) if f in shining else l for f, l in enumerate(labels)]
+    built = UnlabeledFrames.from_frames(chunks, frames.meta)
+    with_glint = UnlabeledFrames(built.positions, built.frame_offsets, frames.meta, labels=np.concatenate(labels))
+    result = reconstruct_ropes(with_glint)
+    assert sorted(len(r) for r in result.structure.ropes) == sorted(len(r) for r in ropes)
+    assert result.traces.n_markers == sum(len(r) for r in ropes)
+    assert np.sum(np.all(result.unused.positions == spot, axis=1)) == len(shining)
+    assert measured_count(result.traces) + result.unused.n_points == with_glint.n_points
+    assert result.report["labeling"]["accuracy"] == 1.0
+
+
 def test_strict_thresholds_report_non_convergence_per_rope():
     frames, _, ropes = swinging_ropes(14, 4.0, gap_rate=0.5)
     params = RopeParams(max_gap_share=0.0, max_rounds=3)

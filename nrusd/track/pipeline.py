@@ -256,7 +256,42 @@ def label_ropes(
     else:
         structure = infer_rope_structure(prefix, n_prefix, params)
     steered = track_markers(frames, params, reverse=reverse, structure=structure, consensus=True, progress=progress)
+    if user_ropes is None:
+        steered, structure = drop_prefix_glints(steered, structure, frames, params.gamma)
     return steered, structure
+
+
+def drop_prefix_glints(tracked: TrackResult, structure: RopeStructure, frames: UnlabeledFrames,
+                       gamma: tuple[float, float, float]) -> tuple[TrackResult, RopeStructure]:
+    """The labeling without the prefix traces that are a rope of their own and never move.
+
+    A glint (3.3's noise: a fixed spot that shines for a while) that lasts
+    minPoints frames of the stationary prefix passes 3.4.1's first round of
+    clustering and, far from every rope, becomes a one-marker rope; it stays
+    where it shone (dangling-ropes seed 56: 39 ghost locations, one of them
+    in motion; 99.81 % labeling accuracy). A trace that is a rope of its own
+    and keeps within 3.4.1's ``gamma`` of its prefix position throughout is
+    no rope: its locations go to the unused data; the other traces keep their ids.
+    """
+    positions = tracked.traces.positions
+    at_rest = np.nanmean(positions[tracked.stationary_slice], axis=0)  # (M, 3)
+    moved = np.abs(positions - at_rest) > np.asarray(gamma)  # False where NaN
+    glints = [int(rope[0]) for rope in structure.ropes if len(rope) == 1 and not moved[:, rope[0]].any()]
+    if not glints:
+        return tracked, structure
+    keep = np.setdiff1d(np.arange(tracked.traces.n_markers), glints)
+    column_of = np.full(tracked.traces.n_markers, -1, dtype=np.int64)
+    column_of[keep] = np.arange(len(keep))
+    kept = [(column_of[rope], lengths) for rope, lengths in zip(structure.ropes, structure.rest_lengths)
+            if column_of[rope[0]] >= 0]
+    traces, source = tracked.traces, tracked.source[:, keep]
+    is_used = np.zeros(frames.n_points, dtype=bool)
+    is_used[source[source >= 0]] = True
+    unused, unused_source = unused_frames(frames, is_used)
+    traces = traces.replace(positions=traces.positions[:, keep], provenance=traces.provenance[:, keep],
+                            ids=traces.ids[keep], names=tuple(traces.names[c] for c in keep) if traces.names else ())
+    result = replace(tracked, traces=traces, unused=unused, source=source, unused_source=unused_source)
+    return result, RopeStructure(ropes=tuple(r for r, _ in kept), rest_lengths=tuple(l for _, l in kept))
 
 
 @dataclass(frozen=True)
