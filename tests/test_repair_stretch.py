@@ -11,7 +11,6 @@ from nrusd.repair.stretch import (
     check_alpha,
     is_stretched,
     segment_lengths,
-    segments_of_traces,
     stretch_ratios,
 )
 from nrusd.rope.structure import RopeStructure
@@ -63,12 +62,6 @@ def test_stretched_means_longer_than_one_plus_alpha_rest_lengths():
     assert (segment_lengths(positions, structure.segments()[0]) > 0.12 * 0.2).all()
     positions[0, 2] = np.nan
     assert is_stretched(positions, structure, 0.12).tolist() == [[False, False]]
-
-
-def test_segments_of_traces_lists_one_or_two_segments():
-    structure = RopeStructure((np.array([3, 1, 0]), np.array([2])), (np.array([0.1, 0.1]), np.zeros(0)))
-    incident = segments_of_traces(structure, 5)
-    assert [sorted(s.tolist()) for s in incident] == [[1], [0, 1], [], [0], []]
 
 
 def test_a_marker_must_lie_within_reach_of_its_nearest_present_rope_mates():

@@ -74,16 +74,6 @@ def are_segments_stretched(positions: np.ndarray, pairs: np.ndarray, rest: np.nd
     return segment_lengths(positions, pairs) / rest > 1.0 + alpha
 
 
-def segments_of_traces(structure: RopeStructure, n_markers: int) -> list[np.ndarray]:
-    """For each trace column, the (k,) int64 indices of the segments it belongs to (0, 1 or 2)."""
-    pairs, _ = structure.segments()
-    incident: list[list[int]] = [[] for _ in range(n_markers)]
-    for index, (a, b) in enumerate(pairs):
-        incident[a].append(index)
-        incident[b].append(index)
-    return [np.asarray(s, dtype=np.int64) for s in incident]
-
-
 class RopeReach:
     """Eq. 3.4 along a rope: a marker lies within the sum of its segments' limits of every other marker.
 
