@@ -107,3 +107,15 @@ def test_limit_stretch_pulls_only_movable_samples_inside_every_limit():
     np.testing.assert_array_equal(positions[0], before[0])  # nothing stretched: untouched
     np.testing.assert_array_equal(positions[~movable], before[~movable])  # fixed samples never move
     assert ratios[2, 2] > 1.12 and (ratios[2, :2] <= 1.12).all()
+
+
+def test_limit_stretch_settles_a_near_taut_chain_inside_its_limits():
+    from nrusd.repair.stretch import limit_stretch, stretch_ratios
+
+    # fixed ends 0.67 m apart across three 0.2 m segments (limit 3 x 0.224 m): 2 mm of slack for the two
+    # synthesized markers between, flung off to the side (dangling-ropes seed 81 left such a chain 1e-4 over)
+    structure = RopeStructure(ropes=(np.arange(5),), rest_lengths=(np.full(4, 0.2),))
+    positions = np.array([[[-0.2, 0, 0], [0, 0, 0], [0.335, 0.5, 0], [0.536, 0.5, 0], [0.67, 0, 0]]])
+    movable = np.array([[False, False, True, True, False]])
+    limit_stretch(positions, movable, structure, 0.12)
+    assert (stretch_ratios(positions, structure) <= 1.12).all()

@@ -12,6 +12,7 @@ from nrusd.errors import CaptureContentError, ParameterError
 from nrusd.repair.unused import (
     UnusedParams,
     add_unused,
+    give_up_stretching_runs,
     hand_over_bridging_runs,
     switch_at_jumps,
     switch_at_passes,
@@ -505,3 +506,61 @@ def test_held_back_locations_carry_a_switch_and_come_back_apart():
     far = cloud(traces.n_frames, {f: [true_end[f] + [0.0, 0.0, 1.0]] for f in range(45, 50)}, traces.meta)
     result = switch_at_jumps(traces, ghost, structure, held_back=far)
     assert result.held_back.n_points == 5 and result.unused.n_points == 1 and not result.given_up.any()
+
+
+def _stretching_run_scene(wrong_start: int, wrong_stop: int, jump_at: int | None = None):
+    """Three markers hang 0.2 m apart and swing 1 mm per frame along x; the middle trace holds a wrong run.
+
+    The middle trace misses its marker from ``wrong_start`` to ``wrong_stop``
+    and holds a ghost there instead: 5 cm beside the marker, and from frame
+    50 on drifting 4 mm per frame towards the rope's far end, so that only
+    its sample at frame 54 stretches a segment past (1 + alpha) x rest.
+    With ``jump_at``, the middle trace has its own marker right up to that
+    frame and jumps onto the ghost there (no gap between). Returns (traces, unused, structure, true positions (F, 3, 3)).
+    """
+    n_frames, t = 100, np.arange(100)
+    meta = CaptureMeta(rate=100.0, source_format="synthetic")
+    truth = np.zeros((n_frames, 3, 3))
+    truth[..., 0] = 0.001 * t[:, None]
+    truth[..., 1] = [2.0, 1.8, 1.6]
+    positions = truth.copy()
+    ghost = truth[:, 1] + [0.0, 0.0, 0.05]
+    ghost[50:, 1] -= 0.004 * (t[50:] - 49)
+    positions[wrong_start:wrong_stop, 1] = ghost[wrong_start:wrong_stop]
+    if jump_at is None:
+        positions[[wrong_start - 1, wrong_stop], 1] = np.nan  # gaps around the wrong run
+    structure = RopeStructure((np.arange(3),), (np.array([0.2, 0.2]),))
+    points = {f: [truth[f, 1]] for f in range(wrong_start, wrong_stop)}
+    return LabeledTraces.from_positions(positions, meta), cloud(n_frames, points, meta), structure, truth
+
+
+def test_the_shorter_of_two_runs_that_stretch_the_rope_is_given_up_whole():
+    traces, unused, structure, truth = _stretching_run_scene(41, 55)
+    assert (np.linalg.norm(traces.positions[:, 1] - traces.positions[:, 0], axis=-1) > 1.12 * 0.2).sum() == 1  # frame 54 only
+    kept, left, _, given_up = give_up_stretching_runs(traces, unused, structure)
+    assert given_up[41:55, 1].all() and given_up.sum() == 14  # the whole run, not just its stretching frame
+    assert (kept.provenance[41:55, 1] == Provenance.MISSING).all()
+    assert left.n_points == unused.n_points + 14  # nothing is lost: the run is unused data again
+    np.testing.assert_array_equal(np.sort(left.positions[:, 2]), np.sort(np.concatenate([unused.positions[:, 2], traces.positions[41:55, 1, 2]])))
+    np.testing.assert_array_equal(kept.positions[:41], traces.positions[:41])
+    np.testing.assert_array_equal(kept.positions[:, [0, 2]], truth[:, [0, 2]])
+
+
+def test_a_run_that_stretches_the_rope_after_a_jump_is_given_up_from_the_jump():
+    traces, unused, structure, _ = _stretching_run_scene(41, 55, jump_at=41)
+    kept, _, _, given_up = give_up_stretching_runs(traces, unused, structure)
+    assert given_up[41:55, 1].all() and given_up.sum() == 14  # the marker's own samples before the 5 cm jump stay
+    np.testing.assert_array_equal(kept.positions[:41, 1], traces.positions[:41, 1])
+
+
+def test_runs_that_keep_the_rope_or_match_in_length_are_kept():
+    traces, unused, structure, _ = _stretching_run_scene(41, 50)  # the ghost never drifts off: nothing stretches
+    kept, left, _, given_up = give_up_stretching_runs(traces, unused, structure)
+    assert not given_up.any() and left.n_points == unused.n_points
+    np.testing.assert_array_equal(kept.positions, traces.positions)
+    # a stretched segment between two runs of the same length: no evidence which is wrong
+    positions = np.zeros((10, 2, 3))
+    positions[:, 1, 1] = 0.3
+    traces = LabeledTraces.from_positions(positions, traces.meta)
+    two = RopeStructure((np.arange(2),), (np.array([0.2]),))
+    assert not give_up_stretching_runs(traces, None, two).given_up.any()

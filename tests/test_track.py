@@ -323,14 +323,17 @@ def test_a_rope_trace_long_in_a_gap_beside_missing_neighbours_does_not_take_the_
 
     # this recording with these artifacts loses three neighbouring markers near its end; one trace,
     # 6 frames into its gap, lies within reach of the next marker along, whose own trace is lost;
-    # the anchor alone prevents it (without the bridged consensus labeling, which also would)
+    # in the tracker the anchor alone prevents it (without the bridged consensus labeling, which also
+    # would); repair then gives up the run it took, which stretches the rope
     frames = real_rope_capture(shared_data / "deform-rope" / "DLO1" / "eval" / "61.npz", 2)
-    accuracy = {}
+    reports = {}
     for anchor in (TrackParams().anchor_after_frames, 10):
         track = TrackParams(anchor_after_frames=anchor, consensus_bridge=False)
-        accuracy[anchor] = reconstruct_ropes(frames, RopeParams(track=track, gaps=GapParams(method="midpoint"))
-                                             ).report["labeling"]["accuracy"]
-    assert accuracy[TrackParams().anchor_after_frames] == 1.0 > accuracy[10]
+        reports[anchor] = reconstruct_ropes(frames, RopeParams(track=track, gaps=GapParams(method="midpoint"))).report
+    anchored, unanchored = reports[TrackParams().anchor_after_frames], reports[10]
+    assert anchored["labeling_tracker"]["accuracy"] == 1.0 > unanchored["labeling_tracker"]["accuracy"]
+    assert anchored["labeling"]["accuracy"] == 1.0 and anchored["stretching_samples_given_up"] == 0
+    assert unanchored["labeling"]["accuracy"] == 1.0 and unanchored["stretching_samples_given_up"] > 0
     assert reconstruct_ropes(frames, RopeParams(gaps=GapParams(method="midpoint"))).report["labeling"]["accuracy"] == 1.0
 
 
@@ -489,6 +492,18 @@ def test_a_ribbon_end_found_again_on_the_marker_two_along_hands_that_run_back_at
     _, result = chain_on_rig("ribbon", 11)
     assert result.report["labeling"]["accuracy"] >= 0.999
     assert result.report["switched_at_jumps"] >= 1
+
+
+def test_a_ribbon_run_that_stretches_the_ribbon_and_that_nothing_explains_is_given_up():
+    from nrusd.eval.traces import evaluate_traces
+
+    # seed 22: for the last 7 frames the first marker's trace held a wand marker, 1.19 x its segment from
+    # the next marker's extrapolation; no swap or switch explains it (99.80 %, 7 stretched segment-frames before)
+    scene, result = chain_on_rig("ribbon", 22)
+    scores = evaluate_traces(result.traces, scene.truth, result.structure)
+    assert scores["stretch"]["stretched_where_truth_is_not"] == 0
+    assert result.report["labeling"]["accuracy"] >= 0.999
+    assert result.report["stretching_samples_given_up"] >= 7
 
 
 def test_lost_jump_rope_traces_are_found_again_only_between_found_neighbours():

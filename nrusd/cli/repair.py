@@ -141,7 +141,8 @@ def run(args: argparse.Namespace) -> int:
         parameters={**nested, **{name: getattr(params, name) for name in ROUND_FIELDS},
                     "result": {key: report[key] for key in ("rounds", "converged", "swaps", "moved_into_lost_middles",
                                                             "bridging_runs_moved", "switched_at_passes", "switched_at_jumps",
-                                                            "recovered_unused", "unused_left")}},
+                                                            "recovered_unused", "stretching_samples_given_up",
+                                                            "unused_left")}},
         inputs=(str(args.input),),
     )
     write_traces_layer(args.output, repaired.traces, provenance, sublayers=(str(args.input),), unused=repaired.unused,

@@ -127,7 +127,8 @@ def run(args: argparse.Namespace) -> int:
                                            reverse=args.reverse, progress=bar.update)
     report = reconstruction.report
     summary = {key: report[key]
-               for key in ("rounds", "converged", "swaps", "recovered_unused", "disputed", "unused_left")}
+               for key in ("rounds", "converged", "swaps", "recovered_unused", "stretching_samples_given_up",
+                           "disputed", "unused_left")}
     summary["ropes"] = report["per_round"][-1]["ropes"]
     provenance = LayerProvenance(
         tool="rope",

@@ -111,25 +111,42 @@ class RopeReach:
                     return False
         return True
 
+    def violations(self, positions: np.ndarray, adjacent: bool = True) -> list[tuple[np.ndarray, int, int]]:
+        """(frames, column a, column b): rope mates of ``positions (F, M, 3)`` (NaN for a gap) farther
+        apart than their reach, every marker between them missing; with ``adjacent``, stretched
+        segments (eq. 3.4) too."""
+        present = ~np.isnan(positions[..., 0])
+        found = []
+        for rope, reach in zip(self.ropes, self.reach):
+            for j in range(len(rope) - 1):
+                between_missing = np.ones(len(positions), dtype=bool)
+                for k in range(j + 1, len(rope)):
+                    both = present[:, rope[j]] & present[:, rope[k]] & between_missing
+                    if adjacent or k > j + 1:
+                        distance = np.linalg.norm(positions[both, rope[j]] - positions[both, rope[k]], axis=-1)
+                        rows = np.nonzero(both)[0][distance > reach[k] - reach[j]]
+                        if len(rows):
+                            found.append((rows, int(rope[j]), int(rope[k])))
+                    between_missing &= ~present[:, rope[k]]
+        return found
+
     def out_of_reach(self, positions: np.ndarray) -> np.ndarray:
         """(F, M) bool: samples of ``positions (F, M, 3)`` farther from a rope mate than its reach, where
         every marker between the two is missing (a segment's own stretch, eq. 3.4, is 3.4.2's to judge)."""
-        present = ~np.isnan(positions[..., 0])
-        out = np.zeros(present.shape, dtype=bool)
-        for rope, reach in zip(self.ropes, self.reach):
-            for j in range(len(rope) - 2):
-                between_missing = ~present[:, rope[j + 1]]
-                for k in range(j + 2, len(rope)):
-                    both = present[:, rope[j]] & present[:, rope[k]] & between_missing
-                    distance = np.linalg.norm(positions[both, rope[j]] - positions[both, rope[k]], axis=-1)
-                    rows = np.nonzero(both)[0][distance > reach[k] - reach[j]]
-                    out[rows, rope[j]] = out[rows, rope[k]] = True
-                    between_missing &= ~present[:, rope[k]]
+        out = np.zeros(positions.shape[:2], dtype=bool)
+        for rows, a, b in self.violations(positions, adjacent=False):
+            out[rows, a] = out[rows, b] = True
         return out
 
 
+# successive over-relaxation of the projections: plain Gauss-Seidel (1.0) creeps onto a near-taut chain's
+# limits, 1e-4 short of them after 200 sweeps where the fixed ends leave 2 mm of slack over three segments
+# (dangling-ropes seed 81); 1.5 settles such chains within 1000 sweeps
+OVER_RELAXATION = 1.5
+
+
 def limit_stretch(positions: np.ndarray, movable: np.ndarray, structure: RopeStructure, max_stretch: float,
-                  max_sweeps: int = 200) -> None:
+                  max_sweeps: int = 1000) -> None:
     """Pull ``movable`` samples in so no rope segment is longer than ``(1 + max_stretch)`` x rest (eq. 3.4), in place.
 
     Each stretched segment is projected back onto its limit, sweep after
@@ -138,7 +155,9 @@ def limit_stretch(positions: np.ndarray, movable: np.ndarray, structure: RopeStr
     correction is shared between two movable ends and taken whole by the one
     movable end otherwise; a segment whose ends are both fixed keeps its
     length (a measured stretch is the data's). Each limit is a convex set, so
-    the sweeps settle wherever the fixed samples leave room.
+    the sweeps settle wherever the fixed samples leave room; each projection
+    goes ``OVER_RELAXATION`` times the excess, a little inside the limit, so
+    that they settle in few sweeps.
 
     Parameters
     ----------
@@ -174,7 +193,7 @@ def limit_stretch(positions: np.ndarray, movable: np.ndarray, structure: RopeStr
             if not over.any():
                 continue
             changed = True
-            excess = ((length[over] - most) / (length[over] * total[over]))[:, None] * offset[over]
+            excess = OVER_RELAXATION * ((length[over] - most) / (length[over] * total[over]))[:, None] * offset[over]
             points[over, a] -= weights[over, a, None] * excess
             points[over, b] += weights[over, b, None] * excess
         if not changed:

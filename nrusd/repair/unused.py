@@ -39,7 +39,9 @@ markers passed close: a trace whose run ends where its marker is still in
 view but would stretch the rope goes back to the pass and takes the unused
 way on from there, if that lasts much longer. A fourth
 (:func:`switch_at_jumps`) splits a trace where its samples jump from one
-marker to another and keeps the side the unused data carries on.
+marker to another and keeps the side the unused data carries on. A last
+(:func:`give_up_stretching_runs`) gives the unused data the shorter of two
+runs that still stretch the rope between them.
 """
 from __future__ import annotations
 
@@ -787,3 +789,77 @@ def hand_over_bridging_runs(
             n_moved += 1
             break
     return traces.replace(positions=positions, provenance=provenance), n_moved
+
+
+def _runs_between_jumps(positions: np.ndarray, present: np.ndarray, min_jump: float) -> np.ndarray:
+    """(F, M) int64: a run number for each present sample of ``positions (F, M, 3)``, -1 elsewhere.
+
+    A run is a stretch of consecutive samples in one trace, broken by a gap or
+    by a jump: a sample more than ``min_jump`` from where the run's last two
+    samples carry it (eq. 3.1, s = 2), or from the run's one sample so far.
+    """
+    numbers = np.full(present.shape, -1, dtype=np.int64)
+    number = -1
+    for column in range(present.shape[1]):
+        length, last = 0, -2  # the current run's length and last frame
+        for frame in np.nonzero(present[:, column])[0].tolist():
+            continues = False
+            if frame == last + 1:
+                carried = positions[last, column]
+                if length >= 2:
+                    carried = 2.0 * carried - positions[last - 1, column]
+                continues = bool(np.linalg.norm(positions[frame, column] - carried) <= min_jump)
+            if not continues:
+                number, length = number + 1, 0
+            numbers[frame, column] = number
+            length, last = length + 1, frame
+    return numbers
+
+
+def give_up_stretching_runs(
+    traces: LabeledTraces,
+    unused: UnlabeledFrames | None,
+    structure: RopeStructure,
+    params: UnusedParams = UnusedParams(),
+) -> Switched:
+    """Give the unused data the shorter of two runs that stretch the rope between them (eq. 3.4, 3.4.2's premise).
+
+    A rope does not stretch, so of two rope mates farther apart than their
+    reach (:meth:`RopeReach.violations`: a stretched segment, or mates whose
+    markers between are all missing), one holds a location that is not its
+    marker's. Swaps (3.4.2) and the switches undo that where another trace or
+    the unused data explains it; what is left is a run that neither explains
+    -- a ghost, or another rope's marker taken for a few frames inside a gap
+    (dangling-ropes seed 10: 14 frames of the next rope's marker, one of them
+    stretched). Of the two runs (:func:`_runs_between_jumps`) the shorter is
+    given up, whole: a wrong choice carries on until a gap or a jump ends it,
+    and the longer run is the better evidence of its marker. Runs of equal
+    length are both kept; the check repeats until nothing is given up.
+
+    Returns
+    -------
+    Switched
+        The traces, the unused locations with the given-up samples, no
+        held-back locations, and where the given-up samples were.
+    """
+    positions, provenance = traces.positions.copy(), traces.provenance.copy()
+    present = provenance != Provenance.MISSING
+    reach = RopeReach(structure, traces.n_markers, params.alpha)
+    given_up = np.zeros(present.shape, dtype=bool)
+    while True:
+        runs = _runs_between_jumps(positions, present, params.min_jump)
+        length = np.bincount(runs[present])
+        shorter = []
+        for rows, a, b in reach.violations(positions):
+            run_a, run_b = runs[rows, a], runs[rows, b]
+            shorter += [run_a[length[run_a] < length[run_b]], run_b[length[run_b] < length[run_a]]]
+        drop = np.isin(runs, np.concatenate(shorter)) & present if shorter else np.zeros_like(present)
+        if not drop.any():
+            break
+        given_up |= drop
+        positions[drop], provenance[drop], present[drop] = np.nan, Provenance.MISSING, False
+    frame, column = np.nonzero(given_up)  # frame by frame
+    counts = np.bincount(frame, minlength=traces.n_frames)
+    dropped = UnlabeledFrames(traces.positions[frame, column], np.concatenate([[0], np.cumsum(counts)]), traces.meta)
+    return Switched(traces.replace(positions=positions, provenance=provenance),
+                    dropped if unused is None else unused.merged(dropped), None, given_up)

@@ -45,6 +45,7 @@ from nrusd.repair.swaps import SwapParams, move_ends_into_lost_middles, repair_s
 from nrusd.repair.unused import (
     UnusedParams,
     add_unused,
+    give_up_stretching_runs,
     hand_over_bridging_runs,
     switch_at_jumps,
     switch_at_passes,
@@ -397,6 +398,10 @@ def repair_ropes(
     gaps filled (3.4.3), then :func:`check_ropes`. It stops when every rope
     converges, when a round changes nothing, or after ``params.max_rounds``;
     each new round starts from the measured and recovered samples again.
+    Where it would stop, the runs that still stretch a rope are given up to
+    the unused data (:func:`~nrusd.repair.unused.give_up_stretching_runs`), as
+    a last resort once the rules that explain a stretch have had their say,
+    and another round follows.
 
     Parameters
     ----------
@@ -420,7 +425,7 @@ def repair_ropes(
     nothing = UnlabeledFrames(np.zeros((0, 3)), np.zeros(traces.n_frames + 1, dtype=np.int64), traces.meta)
     unused = nothing if unused is None else unused
     held_back = nothing if held_back is None else held_back
-    rounds_report, n_swaps, n_recovered, n_moved_into_middles, n_bridging = [], 0, 0, 0, 0
+    rounds_report, n_swaps, n_recovered, n_moved_into_middles, n_bridging, n_given_up = [], 0, 0, 0, 0, 0
     n_switched = {"switched_at_passes": 0, "switched_at_jumps": 0}
     checks, rounds, estimate = [], 0, None
     for rounds in range(1, params.max_rounds + 1):
@@ -438,25 +443,35 @@ def repair_ropes(
             traces, unused, held_back = switched.traces, switched.unused, switched.held_back
         n_before = unused.n_points
         traces, unused = add_unused(traces, unused, structure, params.unused, estimate=estimate)
+        added = n_before - unused.n_points
         kept = traces
         traces = fill_gaps(traces, structure, params.gaps)
         checks = check_ropes(traces, unused.merged(held_back), structure, params)
-        added = n_before - unused.n_points
+        unchanged = (swap_report.n_swaps == 0 and n_folded == 0 and n_bridged == 0 and added == 0
+                     and not any(switched_traces.values())
+                     and np.array_equal(before, kept.provenance))
+        stopping = all(row["converged"] for row in checks) or unchanged or rounds == params.max_rounds
+        n_stretching = 0
+        if stopping:  # the rules above have settled; what still stretches the rope, none of them explains
+            kept, unused, _, given_up = give_up_stretching_runs(kept, unused, structure, params.unused)
+            n_stretching = int(given_up.sum())
+            if n_stretching:
+                traces = fill_gaps(kept, structure, params.gaps)
+                checks = check_ropes(traces, unused.merged(held_back), structure, params)
         n_swaps += swap_report.n_swaps
         n_moved_into_middles += n_folded
         n_bridging += n_bridged
         n_recovered += added
+        n_given_up += n_stretching
         for name, count in switched_traces.items():
             n_switched[name] += count
         rounds_report.append({"round": rounds, "swaps": swap_report.n_swaps, "swap_candidates": swap_report.n_candidates,
                               "moved_into_lost_middles": n_folded, "bridging_runs_moved": n_bridged,
-                              "recovered_unused": added, **switched_traces, "ropes": checks,
+                              "recovered_unused": added, "stretching_samples_given_up": n_stretching,
+                              **switched_traces, "ropes": checks,
                               "messages": list(swap_report.messages)})
-        unchanged = (swap_report.n_swaps == 0 and n_folded == 0 and n_bridged == 0 and added == 0
-                     and not any(switched_traces.values())
-                     and np.array_equal(before, kept.provenance))
-        if all(row["converged"] for row in checks) or unchanged or rounds == params.max_rounds:
-            break
+        if stopping and not (n_stretching and rounds < params.max_rounds):
+            break  # else another round: 3.4.4 may give the given-up locations to the traces they fit
         estimate = traces.positions
         traces = _drop_fills(traces)
     unused = unused.merged(held_back)
@@ -467,6 +482,7 @@ def repair_ropes(
         "moved_into_lost_middles": n_moved_into_middles,
         "bridging_runs_moved": n_bridging,
         "recovered_unused": n_recovered,
+        "stretching_samples_given_up": n_given_up,
         **n_switched,
         "unused_left": int(unused.n_points),
         "converged": converged.tolist(),
