@@ -798,22 +798,21 @@ def _runs_between_jumps(positions: np.ndarray, present: np.ndarray, min_jump: fl
     by a jump: a sample more than ``min_jump`` from where the run's last two
     samples carry it (eq. 3.1, s = 2), or from the run's one sample so far.
     """
-    numbers = np.full(present.shape, -1, dtype=np.int64)
-    number = -1
-    for column in range(present.shape[1]):
-        length, last = 0, -2  # the current run's length and last frame
-        for frame in np.nonzero(present[:, column])[0].tolist():
-            continues = False
-            if frame == last + 1:
-                carried = positions[last, column]
-                if length >= 2:
-                    carried = 2.0 * carried - positions[last - 1, column]
-                continues = bool(np.linalg.norm(positions[frame, column] - carried) <= min_jump)
-            if not continues:
-                number, length = number + 1, 0
-            numbers[frame, column] = number
-            length, last = length + 1, frame
-    return numbers
+    n_frames, n_markers = present.shape
+    # a sample starts a run unless it lies within min_jump of where the run carries it: from the previous
+    # sample alone where that one starts the run, else from the two before (NaN: a gap before)
+    after_start, after_two = present.copy(), present.copy()
+    after_start[1:] &= ~(np.linalg.norm(positions[1:] - positions[:-1], axis=-1) <= min_jump)
+    after_two[2:] &= ~(np.linalg.norm(positions[2:] - 2.0 * positions[1:-1] + positions[:-2], axis=-1) <= min_jump)
+    starts = after_two
+    while True:  # each pass settles one more sample of every chain of consecutive run starts
+        settled = after_two.copy()
+        settled[1:] = np.where(starts[:-1], after_start[1:], after_two[1:])
+        if np.array_equal(settled, starts):
+            break
+        starts = settled
+    numbers = np.cumsum(starts.T.ravel()).reshape(n_markers, n_frames).T - 1
+    return np.where(present, numbers, -1)
 
 
 def give_up_stretching_runs(
