@@ -47,6 +47,7 @@ def test_repair_fills_gaps_and_adds_unused_data(run_cli, traces_layer, tmp_path)
     code, stdout, err = run_cli("repair", path, "-o", out)
     assert code == 0, err
     assert "10 unused location(s) added back" in stdout and "0 still missing" in stdout
+    assert "0 stretching sample(s) given up" in stdout  # the true traces keep the rope
     assert [p for p in check_file(out) if p.severity == "error"] == []
     stage = open_stage(out)
     repaired = read_traces(stage, TRACES_PATH)

@@ -155,5 +155,6 @@ def run(args: argparse.Namespace) -> int:
     n_missing = int((codes == Provenance.MISSING).sum())
     print(f"nrusd repair: {structure.n_ropes} rope(s), {int(repaired.converged.sum())} converged, "
           f"{report['swaps']} swap(s) undone, {report['recovered_unused']} unused location(s) added back, "
+          f"{report['stretching_samples_given_up']} stretching sample(s) given up, "
           f"{n_filled} sample(s) filled, {n_missing} still missing -> {args.output}")
     return 0

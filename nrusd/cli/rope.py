@@ -143,5 +143,6 @@ def run(args: argparse.Namespace) -> int:
     report_convergence("rope", summary["ropes"], report["rounds"])
     n_converged = int(sum(report["converged"]))
     print(f"nrusd rope: {reconstruction.structure.n_ropes} rope(s), {n_converged} converged, "
-          f"{report['swaps']} swap(s) undone, {report['recovered_unused']} unused location(s) added back -> {args.output}")
+          f"{report['swaps']} swap(s) undone, {report['recovered_unused']} unused location(s) added back, "
+          f"{report['stretching_samples_given_up']} stretching sample(s) given up -> {args.output}")
     return 0
