@@ -564,3 +564,20 @@ def test_runs_that_keep_the_rope_or_match_in_length_are_kept():
     traces = LabeledTraces.from_positions(positions, traces.meta)
     two = RopeStructure((np.arange(2),), (np.array([0.2]),))
     assert not give_up_stretching_runs(traces, None, two).given_up.any()
+
+
+def test_runs_break_at_gaps_and_jumps_and_a_runs_second_sample_goes_by_its_first():
+    from nrusd.repair.unused import _runs_between_jumps
+
+    x = 0.01 * np.arange(20.0)  # 1 cm per frame along x
+    x[8:] += 0.05  # a 5 cm jump at frame 8, then on at the same speed
+    x[12] += 0.06  # a one-frame glitch: out at 12, back at 13 (a jump from 12's lone sample)
+    positions = np.zeros((20, 1, 3))
+    positions[:, 0, 0] = x
+    present = np.ones((20, 1), dtype=bool)
+    present[16] = False  # a gap
+    positions[16] = np.nan
+    runs = _runs_between_jumps(positions, present, min_jump=0.04)[:, 0]
+    expected = [0] * 8 + [1] * 4 + [2] + [3] * 3 + [-1] + [4] * 3
+    assert [len(set(runs[np.array(expected) == k])) for k in range(5)] == [1] * 5  # each stretch one run
+    assert len(set(runs[present[:, 0]])) == 5 and (runs[~present[:, 0]] == -1).all()  # and all different
