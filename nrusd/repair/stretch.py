@@ -140,7 +140,7 @@ class RopeReach:
 
 
 # successive over-relaxation of the projections: plain Gauss-Seidel (1.0) creeps onto a near-taut chain's
-# limits, 1e-4 short of them after 200 sweeps where the fixed ends leave 2 mm of slack over three segments
+# limits and was still 1e-4 over them after 200 sweeps where the fixed ends leave 2 mm of slack over three segments
 # (dangling-ropes seed 81); 1.5 settles such chains within 1000 sweeps
 OVER_RELAXATION = 1.5
 

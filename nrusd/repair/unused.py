@@ -51,7 +51,7 @@ from typing import NamedTuple
 import numpy as np
 from scipy.spatial import cKDTree
 
-from nrusd.capture.model import LabeledTraces, Provenance, UnlabeledFrames
+from nrusd.capture.model import CaptureMeta, LabeledTraces, Provenance, UnlabeledFrames
 from nrusd.errors import CaptureContentError, ParameterError, require
 from nrusd.repair.gaps import find_gaps
 from nrusd.repair.stretch import RopeReach, check_alpha
@@ -291,6 +291,13 @@ def add_unused(
     return traces.replace(positions=positions, provenance=provenance), _subset(unused, available)
 
 
+def _by_frame(frames: np.ndarray, positions: np.ndarray, n_frames: int, meta: CaptureMeta) -> UnlabeledFrames:
+    """Locations ``positions (N, 3)`` in frames ``frames (N,)`` as unused data, frame by frame (stable)."""
+    order = np.argsort(frames, kind="stable")
+    counts = np.bincount(frames, minlength=n_frames)
+    return UnlabeledFrames(positions[order], np.concatenate([[0], np.cumsum(counts)]), meta)
+
+
 def _subset(unused: UnlabeledFrames, keep: np.ndarray) -> UnlabeledFrames:
     """The locations of ``unused`` where ``keep (P,)`` is True."""
     frame_of = unused.frame_of_point()[keep]
@@ -462,11 +469,8 @@ class _Switcher:
         left = _subset(self.unused, self.available & ~self.is_held)
         held_left = None if held_back is None else _subset(self.unused, self.available & self.is_held)
         if self.given_up_frames:
-            frame = np.concatenate(self.given_up_frames)
-            order = np.argsort(frame, kind="stable")
-            counts = np.bincount(frame, minlength=self.unused.n_frames)
-            left = left.merged(UnlabeledFrames(np.concatenate(self.given_up_positions)[order],
-                                               np.concatenate([[0], np.cumsum(counts)]), self.unused.meta))
+            left = left.merged(_by_frame(np.concatenate(self.given_up_frames), np.concatenate(self.given_up_positions),
+                                         self.unused.n_frames, self.unused.meta))
         return Switched(self.traces.replace(positions=self.positions, provenance=self.provenance), left, held_left,
                         self.given_up)
 
@@ -848,17 +852,16 @@ def give_up_stretching_runs(
     while True:
         runs = _runs_between_jumps(positions, present, params.min_jump)
         length = np.bincount(runs[present])
-        shorter = []
+        shorter = [np.zeros(0, dtype=np.int64)]
         for rows, a, b in reach.violations(positions):
             run_a, run_b = runs[rows, a], runs[rows, b]
             shorter += [run_a[length[run_a] < length[run_b]], run_b[length[run_b] < length[run_a]]]
-        drop = np.isin(runs, np.concatenate(shorter)) & present if shorter else np.zeros_like(present)
+        drop = np.isin(runs, np.concatenate(shorter))  # runs are -1 where absent
         if not drop.any():
             break
         given_up |= drop
         positions[drop], provenance[drop], present[drop] = np.nan, Provenance.MISSING, False
-    frame, column = np.nonzero(given_up)  # frame by frame
-    counts = np.bincount(frame, minlength=traces.n_frames)
-    dropped = UnlabeledFrames(traces.positions[frame, column], np.concatenate([[0], np.cumsum(counts)]), traces.meta)
+    frame, column = np.nonzero(given_up)
+    dropped = _by_frame(frame, traces.positions[frame, column], traces.n_frames, traces.meta)
     return Switched(traces.replace(positions=positions, provenance=provenance),
                     dropped if unused is None else unused.merged(dropped), None, given_up)
