@@ -612,6 +612,67 @@ def test_a_stretched_segment_is_resolved_by_exchanging_two_folded_neighbours_whe
     np.testing.assert_array_equal(point_of, [0, 1, 3, 2, 5])
 
 
+def test_a_rope_end_folded_onto_its_neighbour_is_exchanged_back_though_the_marker_above_looks_likelier_wrong():
+    from nrusd.track.frame_loop import _exchange_folded
+
+    # rope 0 - 1 - 2 - 3 - 4, 0.1 m segments; the end marker 4 folded up 8 cm beside marker 3 and the two
+    # traces took each other's marker: segment (2, 3) reads 0.128 m. Trace 2 misses its prediction by 1 cm,
+    # traces 3 and 4 none (each follows the marker it took), so trace 2 is the first suspect; exchanging it
+    # with trace 1 does not fit, exchanging trace 3 with the end does (dangling-ropes, one rope, seed 3)
+    locations = np.array([[0.0, 1.0, 0.0], [0.1, 1.0, 0.0], [0.2, 1.0, 0.0], [0.3, 1.0, 0.0], [0.3, 1.08, 0.0]])
+    pairs = np.array([[0, 1], [1, 2], [2, 3], [3, 4]])
+    limits = np.full(4, (1.15 * 0.1) ** 2)
+    segments_of = np.array([[0, -1], [0, 1], [1, 2], [2, 3], [3, -1]])
+    point_of = np.array([0, 1, 2, 4, 3])
+    predicted = locations[point_of] + [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.01, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]
+    exchanged = _exchange_folded(point_of, locations, predicted, pairs, limits, segments_of)
+    np.testing.assert_array_equal(point_of, [0, 1, 2, 3, 4])
+    np.testing.assert_array_equal(exchanged, [[3, 4]])
+
+
+def test_a_folds_exchange_moves_back_to_where_the_two_markers_came_closest():
+    from nrusd.track.frame_loop import _backdate_exchange
+
+    # two traces 0.1 m apart that close in to 1 cm at frame 4 and part again: their labels crossed there,
+    # the fold's exchange came at frame 9
+    gap = np.array([0.1, 0.08, 0.06, 0.03, 0.01, 0.02, 0.04, 0.06, 0.08])
+    positions = np.concatenate([np.column_stack([np.zeros(9), np.ones(9), np.zeros(9)]),
+                                np.column_stack([gap, np.ones(9), np.zeros(9)])])
+    initial = np.column_stack([np.arange(9), 9 + np.arange(9)]).astype(np.int64)
+    history = np.arange(12, dtype=np.float64).reshape(2, 2, 3)
+    n_history, residual = np.array([2, 1]), np.array([[1.0, 2.0], [3.0, 4.0]])
+    source = initial.copy()
+    _backdate_exchange(9, 0, 1, source, positions, history, n_history, residual, 30, 0.04)
+    np.testing.assert_array_equal(source[:5], initial[:5])
+    np.testing.assert_array_equal(source[5:], initial[5:, ::-1])
+    np.testing.assert_array_equal(history, np.arange(12, dtype=np.float64).reshape(2, 2, 3)[:, ::-1])
+    np.testing.assert_array_equal(n_history, [1, 2])
+    np.testing.assert_array_equal(residual, [[2.0, 1.0], [4.0, 3.0]])
+    # never closer than 1 cm, or the closest frame beyond the lookback or behind a gap: the exchange stays at frame 9
+    for closest, lookback, missing_at in ((0.01, 30, None), (0.04, 3, None), (0.04, 30, 6)):
+        source = initial.copy()
+        if missing_at is not None:
+            source[missing_at, 1] = -1
+        expected = source.copy()
+        _backdate_exchange(9, 0, 1, source, positions, history.copy(), n_history.copy(), residual.copy(), lookback,
+                           closest)
+        np.testing.assert_array_equal(source, expected)
+
+
+def test_a_single_rope_whose_end_folds_onto_its_neighbour_keeps_its_labels():
+    from nrusd.capture.rigs import make_scene
+    from nrusd.repair.gaps import GapParams
+    from nrusd.track.pipeline import RopeParams, reconstruct_ropes
+
+    # the end marker folds up past its neighbour at frame 254 and the rope stretches above them from frame 272:
+    # 96.17 % when the tracker dropped the marker above instead, 98.76 % when it exchanged the two at frame 272
+    scene = make_scene("dangling-ropes", seed=3, n_ropes=1)
+    params = RopeParams(track=TrackParams(stationary_seconds=scene.stationary_frames / scene.rate),
+                        gaps=GapParams(method="midpoint"))
+    result = reconstruct_ropes(scene.frames, params)
+    assert result.report["labeling"]["accuracy"] >= 0.999
+
+
 def test_star_shortcut_gives_the_hungarian_assignment_whenever_it_applies():
     from scipy.optimize import linear_sum_assignment
 

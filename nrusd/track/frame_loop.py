@@ -312,10 +312,16 @@ def _exchange_folded(point_of, locations, predicted, pairs, limits, segments_of)
     the outer segment stretches. Of a stretched segment's two ends, the one
     farther from its prediction (the suspect) trades locations with its
     neighbour on the other side when that leaves the suspect's segment and
-    the neighbour's outer segment within their limits; otherwise
+    the neighbour's outer segment within their limits, else the other end
+    does so (a rope's last two markers folded onto each other, then the
+    segment above them stretched: the end's inner neighbour, not the marker
+    above, was off; dangling-ropes with one rope, seed 3); otherwise
     :func:`_drop_stretched` refuses the match. ``segments_of (N, 2)`` are the
-    segments (rows of ``pairs``) at each trace, -1 where none.
+    segments (rows of ``pairs``) at each trace, -1 where none. Returns the
+    exchanged pairs of traces, (K, 2).
     """
+    exchanged = np.empty((len(pairs), 2), dtype=np.int64)
+    n_exchanged = 0
     for e in range(len(pairs)):
         a, b = pairs[e, 0], pairs[e, 1]
         if point_of[a] < 0 or point_of[b] < 0:
@@ -324,24 +330,68 @@ def _exchange_folded(point_of, locations, predicted, pairs, limits, segments_of)
             continue
         miss_a = _squared_distance(locations[point_of[a]], predicted[a])
         miss_b = _squared_distance(locations[point_of[b]], predicted[b])
-        suspect, kept = (a, b) if miss_a >= miss_b else (b, a)
-        for f in segments_of[suspect]:
-            if f < 0 or f == e:
-                continue
-            other = pairs[f, 0] if pairs[f, 1] == suspect else pairs[f, 1]
-            if point_of[other] < 0 or _squared_distance(locations[point_of[kept]], locations[point_of[other]]) > limits[e]:
-                continue
-            fits = True
-            for g in segments_of[other]:
-                if g < 0 or g == f:
-                    continue
-                beyond = pairs[g, 0] if pairs[g, 1] == other else pairs[g, 1]
-                if point_of[beyond] >= 0 and _squared_distance(locations[point_of[suspect]],
-                                                               locations[point_of[beyond]]) > limits[g]:
-                    fits = False
-            if fits:
-                point_of[suspect], point_of[other] = point_of[other], point_of[suspect]
+        first, second = (a, b) if miss_a >= miss_b else (b, a)
+        for suspect, kept in ((first, second), (second, first)):
+            other = _exchange_with_next(point_of, locations, pairs, limits, segments_of, e, suspect, kept)
+            if other >= 0:
+                exchanged[n_exchanged] = suspect, other
+                n_exchanged += 1
                 break
+    return exchanged[:n_exchanged]
+
+
+@njit(cache=True)
+def _exchange_with_next(point_of, locations, pairs, limits, segments_of, e, suspect, kept):
+    """Trade the locations of ``suspect`` and its neighbour beyond stretched segment ``e`` (to ``kept``) if that
+    leaves both within their limits; the neighbour traded with, -1 for none."""
+    for f in segments_of[suspect]:
+        if f < 0 or f == e:
+            continue
+        other = pairs[f, 0] if pairs[f, 1] == suspect else pairs[f, 1]
+        if point_of[other] < 0 or _squared_distance(locations[point_of[kept]], locations[point_of[other]]) > limits[e]:
+            continue
+        fits = True
+        for g in segments_of[other]:
+            if g < 0 or g == f:
+                continue
+            beyond = pairs[g, 0] if pairs[g, 1] == other else pairs[g, 1]
+            if point_of[beyond] >= 0 and _squared_distance(locations[point_of[suspect]],
+                                                           locations[point_of[beyond]]) > limits[g]:
+                fits = False
+        if fits:
+            point_of[suspect], point_of[other] = point_of[other], point_of[suspect]
+            return other
+    return -1
+
+
+@njit(cache=True)
+def _backdate_exchange(i, a, b, source, positions, history, n_history, residual, lookback, closest):
+    """Move an exchange of traces ``a`` and ``b`` at frame ``i`` back to where their labels crossed, in place.
+
+    A fold shows as a stretched segment only some frames after the two
+    markers passed each other (3.4.2). Over the last ``lookback`` frames in
+    which both traces were found, the crossing is the frame after the two
+    came closest (as :func:`nrusd.repair.swaps._crossing_frame` takes it), if
+    they came closer than ``closest`` metres; ``source`` from there to frame
+    ``i - 1`` and the prediction state of those frames are exchanged too.
+    """
+    best, nearest = closest * closest, -1
+    j = i - 1
+    while j >= max(i - lookback, 0) and source[j, a] >= 0 and source[j, b] >= 0:
+        squared = _squared_distance(positions[source[j, a]], positions[source[j, b]])
+        if squared < best:
+            best, nearest = squared, j
+        j -= 1
+    if nearest < 0:
+        return
+    for j in range(nearest + 1, i):
+        source[j, a], source[j, b] = source[j, b], source[j, a]
+    for w in range(min(i - 1 - nearest, history.shape[0])):
+        for k in range(3):
+            history[w, a, k], history[w, b, k] = history[w, b, k], history[w, a, k]
+    n_history[a], n_history[b] = n_history[b], n_history[a]
+    for s in range(residual.shape[0]):
+        residual[s, a], residual[s, b] = residual[s, b], residual[s, a]
 
 
 @njit(cache=True)
@@ -465,7 +515,8 @@ def _structural_estimate(t, located, adjacent, across_from, across_to, seen_i, s
 
 @njit(cache=True)
 def track_frames(start, stop, positions, offsets, history, n_history, gap_length, n_temporary, residual, adaptive,
-                 order_of, table, rules, n_traces, search_radius, radius_growth, max_coast_frames, anchor_after_frames, decay,
+                 order_of, table, rules, n_traces, search_radius, radius_growth, max_coast_frames, anchor_after_frames,
+                 fold_lookback, decay,
                  pairs, limits, segments_of, anchors_needed, body_links, body_limits, enabled, emit, adjacent, across_from, across_to, seen_i, seen_j, alpha, beta,
                  source, temporary_positions, is_temporary):
     """Label frames ``start..stop-1``, carrying the per-trace state (updated in place) from frame to frame.
@@ -479,7 +530,9 @@ def track_frames(start, stop, positions, offsets, history, n_history, gap_length
     its neighbour (eq. 3.5's ``k``). ``radius_growth`` is metres per frame in
     a gap. A rope trace in a gap for more than ``anchor_after_frames`` is
     found again only next to found rope neighbours, a trace on no rope after
-    ``max_coast_frames`` only where its body links hold. ``pairs (E, 2)``/``limits (E,)`` are the
+    ``max_coast_frames`` only where its body links hold. Two rope neighbours
+    exchanged where a fold stretched the rope are exchanged back to where
+    they came closest within ``fold_lookback`` frames. ``pairs (E, 2)``/``limits (E,)`` are the
     rope segments and their squared eq. 3.4 limits (E = 0: no gate),
     ``anchors_needed (N,)`` the found neighbours a lost trace needs,
     ``body_links (K, 2)``/``body_limits (K, 2)`` the anchors of traces on no
@@ -511,7 +564,9 @@ def track_frames(start, stop, positions, offsets, history, n_history, gap_length
         if hi > lo:
             _match_variants(locations, predicted, radius, rules, n_traces, point_of)
             if gate:
-                _exchange_folded(point_of, locations, predicted, pairs, limits, segments_of)
+                for a, b in _exchange_folded(point_of, locations, predicted, pairs, limits, segments_of):
+                    _backdate_exchange(i, a, b, source, positions, history, n_history, residual, fold_lookback,
+                                       search_radius)
                 _drop_stretched(point_of, locations, predicted, pairs, limits, False, no_one)
                 _drop_unanchored(point_of, is_lost, pairs, anchors_needed, locations, body_links, body_limits)
         matched = point_of >= 0

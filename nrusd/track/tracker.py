@@ -89,6 +89,10 @@ class TrackParams:
         metadata={"help": "frames in a gap after which a rope trace is found again only next to a found rope "
                           "neighbour (with the rope structure; an actor's trace, after max_coast_frames, only where the "
                           "distances to its nearest actor markers in the prefix hold)"})
+    fold_lookback: int = field(
+        default=30,  # 0.3 s at 100 Hz: a rope end folded onto its neighbour stretched the rope 18 frames after they passed
+        metadata={"help": "frames back a fold's exchange of two rope neighbours may move, to where they came closest "
+                          "(3.4.2: the stretch shows after the swap)"})
     stationary_seconds: float = field(
         default=1.0,  # 3.4.1: "stationary for approximately one second"
         metadata={"help": "3.4.1: length of the stationary prefix, seconds"})
@@ -143,6 +147,7 @@ class TrackParams:
         require(self.anchor_after_frames >= 0, ParameterError,
                 f"anchor_after_frames must be >= 0, got {self.anchor_after_frames}")
         require(self.max_coast_frames >= 0, ParameterError, f"max_coast_frames must be >= 0, got {self.max_coast_frames}")
+        require(self.fold_lookback >= 0, ParameterError, f"fold_lookback must be >= 0, got {self.fold_lookback}")
         require(np.isfinite(self.stationary_seconds) and self.stationary_seconds > 0, ParameterError,
                 f"stationary_seconds must be positive, got {self.stationary_seconds}")
         require(self.assignment in ASSIGNMENTS, ParameterError,
@@ -377,7 +382,7 @@ def track_from_prefix(
         track_frames(start, stop, frames.positions, frames.frame_offsets, history, n_history, gap_length, n_temporary,
                      residual, params.adaptive_order, order_of, table, rules, n_traces,
                      params.search_radius, params.search_radius * params.gap_radius_growth, params.max_coast_frames,
-                     params.anchor_after_frames,
+                     params.anchor_after_frames, params.fold_lookback,
                      params.order_residual_decay, pairs, limits, segments_of, anchors_needed, links, link_limits, temporary.enabled, emit, temporary.adjacent,
                      temporary.across_from, temporary.across_to, temporary.seen_i, temporary.seen_j,
                      temporary.alpha, temporary.beta, source, temporary_positions, is_temporary)
