@@ -21,7 +21,10 @@ for a single tracker and for the default consensus of three
 per-trace adaptive order (up to 3).
 
 ``--failure``: how forward differencing fails with growing accelerations
-(3.6): accuracy and recall against the 99th-percentile acceleration.
+(3.6): accuracy and recall against the 99th-percentile acceleration; then,
+per second of the jump rope rig (``--seeds``, ``--duration``), the rope
+markers' peak speed, their locations seen and the share kept in their own
+trace.
 
     OMP_NUM_THREADS=1 python tools/bench_track.py
     python tools/bench_track.py --accuracy [--seeds 1 2 3] [--duration 10] [--adaptive]
@@ -121,14 +124,30 @@ def bench_speed(seconds: float, repeats: int) -> None:
     print(f"chain rounds {chain.rounds}, converged {chain.report['converged']}")
 
 
-def rope_scores(source: np.ndarray, labels: np.ndarray, rope_markers: np.ndarray) -> tuple[float, float]:
-    """(accuracy, rope recall): recall is the share of the true rope markers' locations kept in their own trace."""
+def rig_rope_selection(scene) -> RopeSelection | None:
+    """The box around a rig scene's rope markers at rest, 5 cm wider on every side; None without an actor."""
+    rope_markers = np.nonzero(scene.rope_of_trace >= 0)[0]
+    if len(rope_markers) == scene.truth.n_markers:
+        return None
+    rest = scene.truth.positions[0][rope_markers]
+    return RopeSelection(region=tuple(rest.min(0) - 0.05) + tuple(rest.max(0) + 0.05))
+
+
+def kept_in_own_trace(source: np.ndarray, labels: np.ndarray, rope_markers: np.ndarray) -> np.ndarray:
+    """(P,) bool per input location: a true rope marker's location kept in that marker's trace."""
     scores = score_labeling(source, labels)
     present = source >= 0
-    label = labels[source[present]]
     trace = np.broadcast_to(np.arange(source.shape[1]), source.shape)[present]
-    correct = (label == scores.marker_of_trace[trace]) & np.isin(label, rope_markers)
-    return scores.accuracy, float(correct.sum() / max(np.isin(labels, rope_markers).sum(), 1))
+    points = source[present]
+    kept = np.zeros(len(labels), dtype=bool)
+    kept[points[(labels[points] == scores.marker_of_trace[trace]) & np.isin(labels[points], rope_markers)]] = True
+    return kept
+
+
+def rope_scores(source: np.ndarray, labels: np.ndarray, rope_markers: np.ndarray) -> tuple[float, float]:
+    """(accuracy, rope recall): recall is the share of the true rope markers' locations kept in their own trace."""
+    kept = kept_in_own_trace(source, labels, rope_markers)
+    return score_labeling(source, labels).accuracy, float(kept.sum() / max(np.isin(labels, rope_markers).sum(), 1))
 
 
 # labelings compared by --accuracy: the single tracker of 3.4.1 and the default consensus of three
@@ -149,10 +168,7 @@ def bench_accuracy(duration: float, seeds: list[int], adaptive: bool) -> None:
         for seed in seeds:
             scene = make_scene(name, seed=seed, duration=duration)
             rope_markers = np.nonzero(scene.rope_of_trace >= 0)[0]
-            selection = None
-            if len(rope_markers) < scene.truth.n_markers:
-                rest = scene.truth.positions[0][rope_markers]
-                selection = RopeSelection(region=tuple(rest.min(0) - 0.05) + tuple(rest.max(0) + 0.05))
+            selection = rig_rope_selection(scene)
             for label, options in variants.items():
                 track = TrackParams(stationary_seconds=scene.stationary_frames / scene.rate, **options)
                 result = reconstruct_ropes(scene.frames, RopeParams(track=track, gaps=GapParams(method="midpoint")),
@@ -204,6 +220,35 @@ def bench_failure() -> None:
               f"{scores.accuracy:16.5f}  {scores.recall:.4f}  {chain['accuracy']:14.5f}  {chain['recall']:.4f}")
 
 
+def bench_jump_rope_failure(seeds: list[int], duration: float) -> None:
+    """Where the jump rope rig is lost: per second, the rope markers' peak speed, locations seen and share kept."""
+    from nrusd.capture.rigs import make_scene
+
+    print("\njump rope rig: per second of the take, the rope markers' peak speed (m/s, 99th percentile over the "
+          "markers), their locations per marker and frame (split duplicates count) and the share of those kept in "
+          "their own trace")
+    for seed in seeds:
+        scene = make_scene("jump-rope", seed=seed, duration=duration)
+        rope_markers = np.nonzero(scene.rope_of_trace >= 0)[0]
+        track = TrackParams(stationary_seconds=scene.stationary_frames / scene.rate)
+        result = reconstruct_ropes(scene.frames, RopeParams(track=track, gaps=GapParams(method="midpoint")),
+                                   rope_selection=rig_rope_selection(scene))
+        labels = scene.frames.labels
+        kept = kept_in_own_trace(match_source(result.traces, scene.frames), labels, rope_markers)
+        per_second = round(scene.rate)
+        second = scene.frames.frame_of_point() // per_second
+        is_rope = np.isin(labels, rope_markers)
+        truth = scene.truth.positions[:, rope_markers]
+        speed = np.r_[0.0, np.percentile(np.linalg.norm(np.diff(truth, axis=0), axis=2) * scene.rate, 99, axis=1)]
+        rows = []
+        for s in range(int(second.max()) + 1):
+            frames = slice(s * per_second, (s + 1) * per_second)
+            visible = is_rope[second == s].sum() / (len(rope_markers) * len(speed[frames]))
+            share = kept[(second == s) & is_rope].sum() / max(is_rope[second == s].sum(), 1)
+            rows.append(f"{s}s {speed[frames].max():5.1f} {visible:4.2f} {share:4.2f}")
+        print(f"seed {seed:3d}: " + " | ".join(rows))
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seconds", type=float, default=60.0, help="scene length for the speed run")
@@ -218,6 +263,7 @@ def main() -> int:
         bench_accuracy(args.duration, args.seeds, args.adaptive)
     elif args.failure:
         bench_failure()
+        bench_jump_rope_failure(args.seeds, args.duration)
     else:
         bench_speed(args.seconds, args.repeats)
     return 0
