@@ -164,6 +164,7 @@ def bench_accuracy(duration: float, seeds: list[int], adaptive: bool) -> None:
     print("scene           seed  dur  labeling            tracker acc  chain acc  rope recall  swaps left  "
           "stretched (truth not)  converged")
     stretched = {}  # (scene, labeling) -> segment-frames stretched where the truth is not, per seed
+    recalls = {}  # (scene, labeling) -> rope recall per seed
     for name in ("dangling-ropes", "jump-rope", "dropping-rope", "ribbon"):
         for seed in seeds:
             scene = make_scene(name, seed=seed, duration=duration)
@@ -177,6 +178,7 @@ def bench_accuracy(duration: float, seeds: list[int], adaptive: bool) -> None:
                 chain, recall = rope_scores(match_source(result.traces, scene.frames), scene.frames.labels, rope_markers)
                 scores = evaluate_traces(result.traces, scene.truth, result.structure)
                 chains.setdefault((name, label), []).append(chain)
+                recalls.setdefault((name, label), []).append(recall)
                 stretched.setdefault((name, label), []).append(scores["stretch"]["stretched_where_truth_is_not"])
                 print(f"{name:15s} {seed:4d} {duration:4.0f}  {label:18s}  {tracker:11.5f}  {chain:9.5f}  {recall:11.4f}  "
                       f"{scores['swaps_left']:10d}  {scores['stretch']['stretched_where_truth_is_not']:21d}  "
@@ -189,6 +191,7 @@ def bench_accuracy(duration: float, seeds: list[int], adaptive: bool) -> None:
                 params = RopeParams(track=TrackParams(**options), gaps=GapParams(method="midpoint"))
                 chain = reconstruct_ropes(frames, params).report["labeling"]
                 chains.setdefault(("real ropes", label), []).append(chain["accuracy"])
+                recalls.setdefault(("real ropes", label), []).append(chain["recall"])
                 print(f"real {path.parent.parent.name}/{path.name:7s} seed {seed} {label:18s}: chain accuracy "
                       f"{chain['accuracy']:.5f} recall {chain['recall']:.4f}")
 
@@ -197,7 +200,8 @@ def bench_accuracy(duration: float, seeds: list[int], adaptive: bool) -> None:
         target = TARGETS.get(name, 0.99)
         over = stretched.get((name, label), [])
         print(f"summary {name:15s} {label:18s}: chain accuracy mean {np.mean(values):.5f} min {np.min(values):.5f}, "
-              f"{sum(v >= target for v in values)} of {len(values)} >= {target:.1%}"
+              f"{sum(v >= target for v in values)} of {len(values)} >= {target:.1%}; "
+              f"rope recall mean {np.mean(recalls[name, label]):.4f}"
               + (f"; stretched where the truth is not: {sum(over)} segment-frames, on {sum(v > 0 for v in over)} of "
                  f"{len(over)} seeds" if over else ""))
 
