@@ -204,7 +204,7 @@ def test_reverse_time_tracks_a_session_that_comes_to_rest():
 
 def test_bad_parameters_and_empty_captures_are_refused():
     for bad in ({"gamma": (0.02, 0.02)}, {"order": 4}, {"search_radius": -1.0}, {"assignment": "greedy"},
-                {"stationary_seconds": 0.0}, {"hang_weight": 0.0}):
+                {"stationary_seconds": 0.0}, {"hang_weight": 0.0}, {"fold_lookback": -1}):
         with pytest.raises(ParameterError, match=next(iter(bad))):
             TrackParams(**bad)
     meta = CaptureMeta(rate=RATE)
