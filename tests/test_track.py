@@ -14,7 +14,12 @@ import pytest
 
 from nrusd.capture.model import CaptureMeta, LabeledTraces, Provenance, UnlabeledFrames
 from nrusd.errors import CaptureContentError, ParameterError
-from nrusd.eval.track_scenes import RATE, real_rope_capture, swinging_ropes
+from nrusd.eval.track_scenes import (
+    RATE,
+    real_rope_capture,
+    rig_rope_selection,
+    swinging_ropes,
+)
 from nrusd.rope.structure import RopeStructure
 from nrusd.track import (
     RopeSelection,
@@ -417,13 +422,6 @@ def test_jump_rope_structure_is_the_true_rope_order():
     found = marker_of[separated.structure.ropes[0]]
     truth = scene.structure.ropes[0]
     assert list(found) in (list(truth), list(truth[::-1]))
-
-
-def rig_rope_selection(scene) -> RopeSelection:
-    """The box around a rig scene's rope markers at rest, 5 cm wider on every side, as a TD would draw it."""
-    rope = np.nonzero(scene.rope_of_trace >= 0)[0]
-    rest = scene.truth.positions[0][rope]
-    return RopeSelection(region=tuple(rest.min(0) - 0.05) + tuple(rest.max(0) + 0.05))
 
 
 def separated_jump_rope(seed: int):

@@ -43,7 +43,11 @@ from scipy.spatial import cKDTree
 
 from nrusd.capture.model import UnlabeledFrames
 from nrusd.eval.traces import evaluate_traces
-from nrusd.eval.track_scenes import real_rope_capture, swinging_ropes
+from nrusd.eval.track_scenes import (
+    real_rope_capture,
+    rig_rope_selection,
+    swinging_ropes,
+)
 from nrusd.repair.gaps import GapParams
 from nrusd.track import (
     RopeSelection,
@@ -87,8 +91,7 @@ def bench_speed(seconds: float, repeats: int) -> None:
     frames, truth, ropes = swinging_ropes(0, seconds, n_ropes=5, n_markers=5, spacing=0.15, rope_gap=0.3,
                                           n_actor=30, gap_rate=0.2, ghost_rate=10.0, jitter=0.0005)
     n_rope = sum(len(r) for r in ropes)
-    rest = truth.positions[0, :n_rope]
-    selection = RopeSelection(region=tuple(rest.min(0) - 0.05) + tuple(rest.max(0) + 0.05))
+    selection = RopeSelection.around(truth.positions[0, :n_rope])
     labels = frames.labels
     # time labeling and repair only: without labels the chain skips its own scoring
     frames = UnlabeledFrames(frames.positions, frames.frame_offsets, frames.meta)
@@ -122,15 +125,6 @@ def bench_speed(seconds: float, repeats: int) -> None:
         scores = score_labeling(source, labels)
         print(f"{name:14s} accuracy {scores.accuracy:.5f} recall {scores.recall:.4f}")
     print(f"chain rounds {chain.rounds}, converged {chain.report['converged']}")
-
-
-def rig_rope_selection(scene) -> RopeSelection | None:
-    """The box around a rig scene's rope markers at rest, 5 cm wider on every side; None without an actor."""
-    rope_markers = np.nonzero(scene.rope_of_trace >= 0)[0]
-    if len(rope_markers) == scene.truth.n_markers:
-        return None
-    rest = scene.truth.positions[0][rope_markers]
-    return RopeSelection(region=tuple(rest.min(0) - 0.05) + tuple(rest.max(0) + 0.05))
 
 
 def kept_in_own_trace(source: np.ndarray, labels: np.ndarray, rope_markers: np.ndarray) -> np.ndarray:

@@ -16,6 +16,7 @@ import os
 import numpy as np
 
 from nrusd.capture.model import CaptureMeta, LabeledTraces, UnlabeledFrames
+from nrusd.track.actor import RopeSelection
 
 RATE = 100.0  # frames per second of every scene here
 
@@ -125,3 +126,11 @@ def real_rope_capture(path: str | os.PathLike, seed: int = 0) -> UnlabeledFrames
     meta = CaptureMeta(rate=RATE)
     built = UnlabeledFrames.from_frames(chunks, meta)
     return UnlabeledFrames(built.positions, built.frame_offsets, meta, labels=np.concatenate(labels))
+
+
+def rig_rope_selection(scene) -> RopeSelection | None:
+    """The box around a rig scene's rope markers at rest (:meth:`RopeSelection.around`); None without an actor."""
+    rope_markers = np.nonzero(scene.rope_of_trace >= 0)[0]
+    if len(rope_markers) == scene.truth.n_markers:
+        return None
+    return RopeSelection.around(scene.truth.positions[0][rope_markers])

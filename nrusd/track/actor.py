@@ -65,6 +65,12 @@ class RopeSelection:
                     f"rope region: each min must not exceed its max, got {region}")
             object.__setattr__(self, "region", region)
 
+    @classmethod
+    def around(cls, points: np.ndarray, margin: float = 0.05) -> RopeSelection:
+        """The box around ``points (N, 3)`` (the rope markers at rest), ``margin`` metres wider on every side,
+        as a TD would draw it."""
+        return cls(region=tuple(points.min(axis=0) - margin) + tuple(points.max(axis=0) + margin))
+
     def select(self, ids: np.ndarray, means: np.ndarray) -> np.ndarray:
         """(K,) bool: which prefix traces (``ids (K,)``, ``means (K, 3)``) are rope markers."""
         chosen = np.isin(ids, self.ids)
