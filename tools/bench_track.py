@@ -120,10 +120,12 @@ def bench_speed(seconds: float, repeats: int) -> None:
     for name, seconds_taken in best.items():
         print(f"{name:14s} {frames.n_frames / seconds_taken:8.0f} frames/s  ({seconds_taken:.2f} s, "
               f"{seconds_taken / best['baseline']:.2f} x baseline)")
-    chain_source = match_source(chain.traces, frames)
-    for name, source in (("baseline", base), ("track", plain.source), ("chain (rope)", chain_source)):
+    for name, source in (("baseline", base), ("track", plain.source)):
         scores = score_labeling(source, labels)
         print(f"{name:14s} accuracy {scores.accuracy:.5f} recall {scores.recall:.4f}")
+    # the chain's traces are the ropes' alone: its recall counts the rope markers
+    accuracy, recall = rope_scores(match_source(chain.traces, frames), labels, np.arange(n_rope))
+    print(f"{'chain (rope)':14s} accuracy {accuracy:.5f} rope recall {recall:.4f}")
     print(f"chain rounds {chain.rounds}, converged {chain.report['converged']}")
 
 
