@@ -81,6 +81,20 @@ def test_a_marker_must_lie_within_reach_of_its_nearest_present_rope_mates():
     np.testing.assert_array_equal(out, [[False, True, False, True, False], [False] * 5])
 
 
+def test_within_reach_answers_fits_for_every_trace_at_once():
+    structure = RopeStructure((np.arange(4), np.arange(4, 7)), (np.full(3, 0.2), np.full(2, 0.3)))
+    reach = RopeReach(structure, 8, alpha=0.12)
+    rng = np.random.default_rng(0)
+    positions = rng.uniform(-0.5, 0.5, size=(30, 8, 3))
+    positions[rng.random((30, 8)) < 0.4] = np.nan  # whole samples missing, some ropes entirely
+    frames = rng.integers(0, 30, size=200)
+    points = rng.uniform(-0.5, 0.5, size=(200, 3))
+    within = reach.within_reach(positions, frames, points)
+    expected = [[reach.fits(positions, f, column, point) for column in range(8)] for f, point in zip(frames, points)]
+    np.testing.assert_array_equal(within, expected)
+    assert within.any() and not within.all()
+
+
 @pytest.mark.parametrize("alpha", [0.0, 1.0, float("nan"), -0.1])
 def test_bad_alpha_is_a_parameter_error(alpha):
     with pytest.raises(ParameterError, match="alpha"):

@@ -91,7 +91,7 @@ def test_unused_frames_must_match_the_traces(ropes):
 @pytest.mark.parametrize("changes", [{"alpha": 2.0}, {"max_distance": 0.0}, {"max_prediction_error": 0.0},
                                      {"max_rounds": 0}, {"max_fill_error": -0.01}, {"max_fill_error": np.nan},
                                      {"min_fill_run": 0}, {"min_pass_distance": -1.0}, {"pass_gain": 0.5},
-                                     {"min_jump": 0.0}, {"whip_radius": np.inf}])
+                                     {"min_jump": 0.0}, {"whip_radius": np.inf}, {"min_structure_run": -1}])
 def test_bad_unused_parameters_name_the_parameter(changes):
     with pytest.raises(ParameterError, match=next(iter(changes))):
         UnusedParams(**changes)
@@ -168,18 +168,19 @@ def test_a_marker_back_after_a_hidden_stretch_is_found_inside_its_gap_along_the_
     traces, points = _hidden_then_back_elsewhere(truth, middle, slice(60, 80), 80)
     points[120] = points[120] + [truth.positions[120, middle] + [0.05, 0.0, 0.0]]  # a ghost 5 cm off the fill
     unused = cloud(truth.n_frames, points, truth.meta)
+    fill_only = UnusedParams(min_structure_run=0)  # the neighbours' distances would find it too
     # the gap runs to the end and the marker came back far from its last sighting: gap ends never reach it
-    plain, left = add_unused(traces, unused, structure)
+    plain, left = add_unused(traces, unused, structure, fill_only)
     assert (plain.provenance[60:, middle] == Provenance.MISSING).all() and left.n_points == unused.n_points
     # a fill with the error of a midpoint estimate (1 cm) finds every sample of it, and not the ghost
     estimate = truth.positions + [0.0, 0.0, 0.01]
-    found, left = add_unused(traces, unused, structure, estimate=estimate)
+    found, left = add_unused(traces, unused, structure, fill_only, estimate=estimate)
     assert (found.provenance[80:, middle] == Provenance.RECOVERED_UNUSED).all()
     assert (found.provenance[60:80, middle] == Provenance.MISSING).all()
     np.testing.assert_array_equal(found.positions[80:, middle], truth.positions[80:, middle])
     assert left.n_points == 1 and np.allclose(left.positions[0], truth.positions[120, middle] + [0.05, 0, 0])
     # off by more than max_fill_error, it finds nothing
-    far, _ = add_unused(traces, unused, structure, estimate=truth.positions + [0.0, 0.0, 0.03])
+    far, _ = add_unused(traces, unused, structure, fill_only, estimate=truth.positions + [0.0, 0.0, 0.03])
     assert (far.provenance[60:, middle] == Provenance.MISSING).all()
 
 
@@ -191,14 +192,93 @@ def test_inside_a_gap_nothing_is_taken_where_it_is_ambiguous_or_the_fill_extrapo
     twin = {f: p + [truth.positions[f, middle] + [0.0, 0.015, 0.0]] for f, p in points.items()}
     twins, _ = add_unused(traces, cloud(truth.n_frames, twin, truth.meta), structure, estimate=truth.positions)
     assert (twins.provenance[60:, middle] == Provenance.MISSING).all()
-    # a rope end has one neighbour: its fill is an extrapolation and is not gone by
+    # a rope end has one neighbour: its fill is an extrapolation and is not gone by (nor its neighbour, here)
     traces, points = _hidden_then_back_elsewhere(truth, end, slice(60, 80), 80)
-    ends, _ = add_unused(traces, cloud(truth.n_frames, points, truth.meta), structure, estimate=truth.positions)
+    ends, _ = add_unused(traces, cloud(truth.n_frames, points, truth.meta), structure, estimate=truth.positions,
+                         params=UnusedParams(min_structure_run=0))
     assert (ends.provenance[60:, end] == Provenance.MISSING).all()
     # runs shorter than min_fill_run are not taken
     traces, points = _hidden_then_back_elsewhere(truth, middle, slice(60, 80), 196)
     short, _ = add_unused(traces, cloud(truth.n_frames, points, truth.meta), structure, estimate=truth.positions)
     assert (short.provenance[60:, middle] == Provenance.MISSING).all()
+
+
+def test_a_lost_rope_end_is_found_again_where_its_neighbour_says(ropes):
+    # back far from its last sighting after 20 frames unseen, to the end of the take: no gap end reaches
+    # it and its fill extrapolates, but it lies at its rest length from its found neighbour
+    truth, structure = ropes
+    end = 4
+    traces, points = _hidden_then_back_elsewhere(truth, end, slice(60, 80), 80)
+    points[150] = points[150] + [truth.positions[150, 3] + [0.0, 0.05, 0.0]]  # a ghost off the neighbour's shell
+    found, left = add_unused(traces, cloud(truth.n_frames, points, truth.meta), structure)
+    assert (found.provenance[80:, end] == Provenance.RECOVERED_UNUSED).all()
+    assert (found.provenance[60:80, end] == Provenance.MISSING).all()
+    np.testing.assert_array_equal(found.positions[80:, end], truth.positions[80:, end])
+    assert left.n_points == 1
+    # a run shorter than min_structure_run is no evidence: a glint can sit on the shell that long
+    traces, points = _hidden_then_back_elsewhere(truth, end, slice(60, 80), truth.n_frames - 19)
+    short, _ = add_unused(traces, cloud(truth.n_frames, points, truth.meta), structure)
+    assert (short.provenance[60:, end] == Provenance.MISSING).all()
+
+
+def _two_short_ropes(location: np.ndarray, rival_lost: bool):
+    """Two two-marker ropes hanging 0.28 m apart, both ends lost from frame 10 (rope B's with ``rival_lost``),
+    and an unused ``location (3,)`` in frames 10-59: (traces, unused, structure)."""
+    n_frames = 60
+    meta = CaptureMeta(rate=100.0, source_format="synthetic")
+    positions = np.zeros((n_frames, 4, 3))
+    positions[:, 0], positions[:, 1] = [0.0, 2.0, 0.0], [0.0, 1.8, 0.0]
+    positions[:, 2], positions[:, 3] = [0.28, 2.0, 0.0], [0.28, 1.8, 0.0]
+    positions[10:, 1] = np.nan
+    if rival_lost:
+        positions[10:, 3] = np.nan
+    structure = RopeStructure((np.array([0, 1]), np.array([2, 3])), (np.array([0.2]), np.array([0.2])))
+    unused = cloud(n_frames, {f: [location] for f in range(10, n_frames)}, meta)
+    return LabeledTraces.from_positions(positions, meta), unused, structure
+
+
+def test_a_location_within_reach_of_another_ropes_lost_end_is_not_taken():
+    # 0.199 m from rope A's anchor (on its end's shell) and 0.108 m from rope B's: it may be B's end
+    location = np.array([0.19, 1.94, 0.0])
+    traces, unused, structure = _two_short_ropes(location, rival_lost=True)
+    found, left = add_unused(traces, unused, structure)
+    assert (found.provenance[10:, 1] == Provenance.MISSING).all() and left.n_points == unused.n_points
+    # with B's end found, nothing else could be there: A's end takes it
+    traces, unused, structure = _two_short_ropes(location, rival_lost=False)
+    found, left = add_unused(traces, unused, structure)
+    assert (found.provenance[10:, 1] == Provenance.RECOVERED_UNUSED).all() and left.n_points == 0
+
+
+def test_a_found_markers_split_duplicate_is_not_taken_for_its_lost_neighbour(ropes):
+    # the rope's last marker lost; a duplicate of the marker two up sits on its shell around the marker between
+    truth, structure = ropes
+    positions = truth.positions.copy()
+    positions[50:, 4] = np.nan
+    traces = LabeledTraces.from_positions(positions, truth.meta)
+    duplicate = {f: [truth.positions[f, 2] + [0.005, 0.0, 0.0]] for f in range(50, truth.n_frames)}
+    found, left = add_unused(traces, cloud(truth.n_frames, duplicate, truth.meta), structure)
+    assert (found.provenance[50:, 4] == Provenance.MISSING).all() and left.n_points == truth.n_frames - 50
+
+
+def test_a_gap_end_leaves_a_location_where_another_ropes_lost_end_would_be():
+    # rope A's end, its neighbour gone too, would grow on to a location 1 mm on from its last sample; that
+    # location is also where rope B's lost end hangs from B's measured anchor, and off A's own rope
+    n_frames = 40
+    meta = CaptureMeta(rate=100.0, source_format="synthetic")
+    positions = np.full((n_frames, 4, 3), np.nan)
+    path = np.column_stack([0.001 * np.arange(n_frames), np.full(n_frames, 1.8), np.zeros(n_frames)])
+    positions[:20, 0] = [0.0, 2.0, 0.0]
+    positions[:20, 1] = path[:20]
+    positions[:, 2] = [0.221, 1.8, 0.0]  # B's anchor: the path lies 0.182-0.201 m from it, on B's end's shell
+    structure = RopeStructure((np.array([0, 1]), np.array([2, 3])), (np.array([0.2]), np.array([0.2])))
+    unused = cloud(n_frames, {f: [path[f]] for f in range(20, n_frames)}, meta)
+    no_seeds = UnusedParams(min_structure_run=0)
+    found, left = add_unused(LabeledTraces.from_positions(positions, meta), unused, structure, no_seeds)
+    assert (found.provenance[20:, 1] == Provenance.MISSING).all() and left.n_points == unused.n_points
+    # with B's anchor unseen there is no other rope's end to be: A's end grows on
+    positions[20:, 2] = np.nan
+    found, left = add_unused(LabeledTraces.from_positions(positions, meta), unused, structure, no_seeds)
+    assert (found.provenance[20:, 1] == Provenance.RECOVERED_UNUSED).all() and left.n_points == 0
 
 
 def _passing_marker_scene(marker_seen_after_the_run: bool):

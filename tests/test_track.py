@@ -733,3 +733,11 @@ def test_a_rope_run_that_keeps_a_lost_actor_markers_body_links_goes_to_that_mark
     # off with no tolerance; and a run shorter than min_run stays where it is
     assert hand_rigid_runs_to_actor(rope, actor, links, 0.0, 5)[2] == 0
     assert hand_rigid_runs_to_actor(rope, actor, links, 0.03, 41)[2] == 0
+
+
+def test_rope_markers_lost_while_in_view_are_found_again_by_their_rope_neighbours():
+    # seed 27: rope ends and second-to-last markers lost by the tracker stayed unused for seconds while in view
+    # (recall 0.850); found again where their measured neighbours put them, they are kept (0.93), and rightly
+    _, result = chain_on_rig("dangling-ropes", 27)
+    assert result.report["labeling"]["accuracy"] >= 0.999
+    assert result.report["labeling"]["recall"] >= 0.92

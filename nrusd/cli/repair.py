@@ -17,7 +17,10 @@ DESCRIPTION = """Repair the rope traces of /Capture/Traces in rounds, as 'nrusd 
      a trace jumped onto and that bridges another trace's gap goes to that gap;
   3. unused data (3.4.4, eq. 3.9): locations in /Capture/Unused that fit a gap's
      ends without stretching the rope, where the trace's velocity carries it
-     (--unused-max-prediction-error), are added back, until none fit;
+     (--unused-max-prediction-error), are added back, until none fit; from the
+     second round on, a trace lost for long is found again where its measured
+     rope neighbours put it, at its rest lengths, for --unused-min-structure-run
+     frames, and grows from there;
   4. gaps (3.4.3): gaps under --gap-small-gap frames are interpolated linearly,
      longer ones from neighbouring markers on the same rope (--gap-method
      constrained, the default, or the dissertation's recursive midpoint

@@ -85,6 +85,7 @@ class RopeReach:
 
     def __init__(self, structure: RopeStructure, n_markers: int, alpha: float):
         check_alpha(alpha)
+        self.segments = structure.segments()
         self.ropes = structure.ropes
         self.rope_of = structure.rope_of_trace(n_markers)
         self.index_of = np.full(n_markers, -1, dtype=np.int64)
@@ -110,6 +111,24 @@ class RopeReach:
                 if offset @ offset > (reach[k] - reach[j]) ** 2:
                     return False
         return True
+
+    def within_reach(self, positions: np.ndarray, frames: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """(N, M) bool: :meth:`fits` for ``points (N, 3)`` in ``frames (N,)`` as every trace's sample at once
+        (True for traces on no rope, and on a side with no rope mate present)."""
+        within = np.ones((len(points), len(self.rope_of)), dtype=bool)
+        for rope, reach in zip(self.ropes, self.reach):
+            present = ~np.isnan(positions[frames][:, rope, 0])  # (N, K)
+            order = np.arange(len(rope))
+            # the nearest present mate before and after each marker along the rope, -1 for none
+            before = np.maximum.accumulate(np.where(present, order, -1), axis=1)
+            before = np.concatenate([np.full((len(points), 1), -1), before[:, :-1]], axis=1)
+            after = np.minimum.accumulate(np.where(present, order, len(rope))[:, ::-1], axis=1)[:, ::-1]
+            after = np.concatenate([after[:, 1:], np.full((len(points), 1), len(rope))], axis=1)
+            for mate in (before, np.where(after < len(rope), after, -1)):
+                anchor = positions[frames[:, None], rope[np.maximum(mate, 0)]]  # (N, K, 3)
+                distance = np.linalg.norm(points[:, None] - anchor, axis=-1)
+                within[:, rope] &= (mate < 0) | (distance <= np.abs(reach[order] - reach[np.maximum(mate, 0)]))
+        return within
 
     def violations(self, positions: np.ndarray, adjacent: bool = True) -> list[tuple[np.ndarray, int, int]]:
         """(frames, column a, column b): rope mates of ``positions (F, M, 3)`` (NaN for a gap) farther

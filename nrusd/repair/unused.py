@@ -34,10 +34,21 @@ were hidden for a while and came back elsewhere, which gap ends never
 reach (dangling-ropes seeds 1-20: 785 found, none wrong; with what grows
 from them, recall up 0.5 points on average and up to 2).
 
-A third (:func:`switch_at_passes`) undoes a tracker's wrong turn where two
+A third seeds from the rope itself (:func:`_on_structure`): a trace lost
+for long beside a measured rope neighbour -- a rope end, or the second of
+two lost neighbours -- has neither a gap end nor a fill to go by, but its
+marker lies on the neighbours' shells, within ``(1 - alpha, 1 + alpha)``
+rest lengths; the one unused location there, fitting no other lost trace,
+for ``min_structure_run`` frames in a row, is found again and grows out
+like a gap end; and gap ends no longer grow onto a location on another
+rope's lost trace's shell and off their own (dangling-ropes seeds 1-100,
+10 s: rope recall 0.815 -> 0.846, mean accuracy 99.984 -> 99.980 %;
+ribbon 0.862 -> 0.900; real ropes 0.975 -> 0.993, still 100 % right).
+
+A fourth (:func:`switch_at_passes`) undoes a tracker's wrong turn where two
 markers passed close: a trace whose run ends where its marker is still in
 view but would stretch the rope goes back to the pass and takes the unused
-way on from there, if that lasts much longer. A fourth
+way on from there, if that lasts much longer. A fifth
 (:func:`switch_at_jumps`) splits a trace where its samples jump from one
 marker to another and keeps the side the unused data carries on. A last
 (:func:`give_up_stretching_runs`) gives the unused data the shorter of two
@@ -45,6 +56,7 @@ runs that still stretch the rope between them.
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -72,6 +84,7 @@ class UnusedParams:
     min_jump: float = field(default=0.04, metadata={"help": "metres: a rope trace's sample this far from its constant-velocity prediction is a jump to another marker's run"})  # TrackParams.search_radius: the tracker matches within it of the prediction
     whip_radius: float = field(default=0.08, metadata={"help": "metres: a continuation through the unused data goes on to the only location this near its prediction where none is within max_prediction_error"})  # a whipped ribbon's end accelerates up to 60 mm/frame^2 (ribbon rig)
     min_fill_run: int = field(default=5, metadata={"help": "frames: fewest consecutive gap frames such locations must cover, linked frame to frame within max_distance"})  # 3.4.3: gaps under 5 frames are small
+    min_structure_run: int = field(default=20, metadata={"help": "frames: fewest consecutive gap frames a run of unused locations must fit a lost rope trace's segments to be found again there; 0 turns it off"})  # with no fill to go by, only a long run tells a marker from a glint (rig ghosts: geometric, mean 8 frames; 7 % last 20)
 
     def __post_init__(self) -> None:
         check_alpha(self.alpha)
@@ -93,6 +106,8 @@ class UnusedParams:
                 f"whip_radius must be a distance in metres >= 0, got {self.whip_radius!r}")
         require(isinstance(self.min_fill_run, int) and self.min_fill_run >= 1, ParameterError,
                 f"min_fill_run must be a whole number of frames >= 1, got {self.min_fill_run!r}")
+        require(isinstance(self.min_structure_run, int) and self.min_structure_run >= 0, ParameterError,
+                f"min_structure_run must be a whole number of frames >= 0, got {self.min_structure_run!r}")
 
 
 def _gap_ends(present: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -195,13 +210,119 @@ def _along_fill(positions: np.ndarray, estimate: np.ndarray, locations: np.ndarr
     frame_index, column, index, location = frame_index[keep], column[keep], index[keep], location[keep]
     if not len(column):
         return empty, empty, empty
+    return _long_runs(frame_index, column, index, location, params.max_distance, params.min_fill_run)
+
+
+def _long_runs(frame_index: np.ndarray, column: np.ndarray, index: np.ndarray, location: np.ndarray, max_step: float,
+               min_run: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The samples ``(frame_index, column)`` taking ``location (N, 3)`` (``index`` into the unused data) that
+    follow each other in consecutive frames of one column, each within ``max_step`` of the last, for at
+    least ``min_run`` frames; (frames, columns, indices), by column and frame."""
+    if not len(column):
+        return frame_index, column, index
     order = np.lexsort((frame_index, column))
     frame_index, column, index, location = frame_index[order], column[order], index[order], location[order]
     linked = ((column[1:] == column[:-1]) & (frame_index[1:] == frame_index[:-1] + 1)
-              & (np.linalg.norm(location[1:] - location[:-1], axis=-1) <= params.max_distance))
+              & (np.linalg.norm(location[1:] - location[:-1], axis=-1) <= max_step))
     run = np.cumsum(np.concatenate([[True], ~linked])) - 1
-    long_enough = np.bincount(run)[run] >= params.min_fill_run
+    long_enough = np.bincount(run)[run] >= min_run
     return frame_index[long_enough], column[long_enough], index[long_enough]
+
+
+# locations looked at beside a found neighbour for a lost trace's gap sample (a shell of eq. 3.4's width)
+STRUCTURE_CANDIDATES = 8
+
+
+def _lost_on_other_ropes(present: np.ndarray, rope_of: np.ndarray, frames: np.ndarray, columns: np.ndarray) -> np.ndarray:
+    """(N, M) bool: the rope traces missing in ``frames (N,)`` on another rope than ``columns (N,)``'s."""
+    return ~present[frames] & (rope_of[None, :] >= 0) & (rope_of[None, :] != rope_of[columns][:, None])
+
+
+def _on_shells(positions: np.ndarray, measured: np.ndarray, frames: np.ndarray, points: np.ndarray, pairs: np.ndarray,
+               rest: np.ndarray, alpha: float) -> np.ndarray:
+    """(N, M) bool: ``points (N, 3)`` in ``frames (N,)`` would keep every segment to a measured rope neighbour
+    of trace ``m`` within ``(1 - alpha, 1 + alpha)`` times its rest length, and trace ``m`` has such a neighbour.
+
+    A rope hanging in motion keeps its chords near their rest length, so
+    this shell is where a lost marker is; eq. 3.4 alone bounds it only from
+    above.
+    """
+    n_fit = np.zeros((len(points), positions.shape[1]), dtype=np.int64)
+    n_measured = np.zeros_like(n_fit)
+    for (a, b), length in zip(pairs, rest):
+        for own, other in ((a, b), (b, a)):
+            distance = np.linalg.norm(points - positions[frames, other], axis=-1)  # NaN where other is missing
+            known = measured[frames, other]
+            n_measured[:, own] += known
+            n_fit[:, own] += known & ((1.0 - alpha) * length < distance) & (distance <= (1.0 + alpha) * length)
+    return (n_measured > 0) & (n_fit == n_measured)
+
+
+def _on_structure(positions: np.ndarray, measured: np.ndarray, locations: np.ndarray, location_frames: np.ndarray,
+                  pairs: np.ndarray, rest: np.ndarray, reach: RopeReach,
+                  params: UnusedParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(frames, columns, indices into ``locations``): unused locations where a lost rope trace's segments hold.
+
+    A rope trace lost for long has neither a gap end near its marker nor a
+    fill between two found neighbours to go by (a rope end, or two lost
+    neighbours in a row: dangling-ropes seed 9, where three markers of one
+    rope were unused for up to 7 s while in view). Its measured neighbours
+    still say where it is: a gap sample of ``positions (F, M, 3)`` takes the
+    one location of ``locations (P, 3)`` (in frames ``location_frames (P,)``)
+    on its shell (:func:`_on_shells`) if that location is on no other gap
+    sample's shell there, within reach of no lost trace of another rope
+    (:meth:`~nrusd.repair.stretch.RopeReach.within_reach`) and not beside a
+    found rope marker (a pass or a split duplicate), and such locations
+    follow each other, each within ``min_jump`` of the last, for at least
+    ``min_structure_run`` frames. What follows grows from there like a gap end.
+    """
+    empty = np.zeros(0, dtype=np.int64)
+    if params.min_structure_run == 0 or not len(locations) or not len(pairs):
+        return empty, empty, empty
+    present = ~np.isnan(positions[..., 0])
+    asking = np.zeros(positions.shape[:2], dtype=bool)  # gap samples beside a measured rope neighbour
+    for a, b in pairs:
+        asking[:, a] |= ~present[:, a] & measured[:, b]
+        asking[:, b] |= ~present[:, b] & measured[:, a]
+    offered = np.nonzero(asking.any(axis=1)[location_frames])[0]
+    if not len(offered):
+        return empty, empty, empty
+    high = (1.0 + params.alpha) * rest
+    separation = 10.0 * high.max() + 1e3  # frames far apart along a fourth axis: one tree for every frame
+    tree = cKDTree(np.column_stack([locations[offered], location_frames[offered] * separation]))
+    near = []  # (frame, column, location) of locations within a segment's limit of a measured neighbour
+    crowded = np.zeros_like(asking)  # every candidate slot taken: no place to pick a marker from
+    for s, (a, b) in enumerate(pairs):
+        for own, other in ((a, b), (b, a)):
+            frame_index = np.nonzero(~present[:, own] & measured[:, other])[0]
+            _, nearby = tree.query(np.column_stack([positions[frame_index, other], frame_index * separation]),
+                                   k=STRUCTURE_CANDIDATES, distance_upper_bound=high[s])
+            crowded[frame_index[nearby[:, -1] < len(offered)], own] = True
+            slot, rank = np.nonzero(nearby < len(offered))
+            near.append(np.stack([frame_index[slot], np.full(len(slot), own), offered[nearby[slot, rank]]]))
+    frame_index, column, index = np.unique(np.concatenate(near, axis=1), axis=1)
+    shells = _on_shells(positions, measured, frame_index, locations[index], pairs, rest, params.alpha)
+    fits = shells[np.arange(len(index)), column] & ~crowded[frame_index, column]
+    # on no other gap sample's shell, and the only location on this one's
+    rope_of = reach.rope_of
+    others = asking[frame_index] & shells
+    others[np.arange(len(index)), column] = False
+    fits &= ~others.any(axis=1)
+    frame_index, column, index = frame_index[fits], column[fits], index[fits]
+    sample = frame_index * positions.shape[1] + column
+    _, which, count = np.unique(sample, return_inverse=True, return_counts=True)
+    alone = count[which.ravel()] == 1
+    # nor within reach of a lost trace of another rope: a rope end that fits a neighbouring rope's lost end
+    rival = _lost_on_other_ropes(present, rope_of, frame_index, column)
+    alone &= ~(rival & reach.within_reach(positions, frame_index, locations[index])).any(axis=1)
+    # nor at a pass of a found rope marker, or its split duplicate (dangling-ropes seed 1)
+    offset = np.where((rope_of >= 0)[None, :, None], positions[frame_index] - locations[index][:, None], np.nan)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # a frame with no rope marker found: nothing is near
+        near_found = np.nanmin(np.linalg.norm(offset, axis=-1), axis=1)
+    alone &= ~(near_found <= params.min_pass_distance)
+    frame_index, column, index = frame_index[alone], column[alone], index[alone]
+    return _long_runs(frame_index, column, index, locations[index], params.min_jump, params.min_structure_run)
 
 
 def add_unused(
@@ -211,6 +332,7 @@ def add_unused(
     params: UnusedParams = UnusedParams(),
     *,
     estimate: np.ndarray | None = None,
+    from_structure: bool = True,
 ) -> tuple[LabeledTraces, UnlabeledFrames | None]:
     """Fill gap samples from unused provisional locations (3.4.4, eq. 3.9).
 
@@ -227,6 +349,9 @@ def add_unused(
         A fill of the same traces (the previous round's, 3.4.3): unused
         locations along it inside a gap are found again first
         (:func:`_along_fill`) and grow out from there like gap ends.
+    from_structure : bool
+        Find lost traces again where their rope neighbours put them
+        (:func:`_on_structure`, unless ``params.min_structure_run`` is 0).
 
     Returns
     -------
@@ -242,22 +367,52 @@ def add_unused(
     pairs, rest = structure.segments()
     reach = RopeReach(structure, traces.n_markers, params.alpha)
     available = np.ones(unused.n_points, bool)
-    offsets = unused.frame_offsets
     limit = (1.0 + params.alpha) * rest
 
-    # Only the first round looks at every gap end. An end that is not filled in a round never is later:
-    # its candidates only lose locations to other ends, its prediction only gains a sample to go by,
-    # and a rope neighbour once present only vetoes more; so later rounds look only at the ends that
-    # the samples just added are the reference of.
+    def take(frames: np.ndarray, columns: np.ndarray, points: np.ndarray) -> None:
+        positions[frames, columns] = unused.positions[points]
+        provenance[frames, columns] = Provenance.RECOVERED_UNUSED
+        available[points] = False
+
     if estimate is not None and params.max_fill_error > 0 and len(pairs):
         spare = np.nonzero(available)[0]
         frames, columns, index = _along_fill(positions, estimate, unused.positions[spare], unused.frame_of_point()[spare],
                                              pairs, limit, params)
-        positions[frames, columns] = unused.positions[spare[index]]
-        provenance[frames, columns] = Provenance.RECOVERED_UNUSED
-        available[spare[index]] = False
+        take(frames, columns, spare[index])
     present = provenance != Provenance.MISSING
     frames, columns, references = _gap_ends(present)
+    while True:
+        _grow_from_ends(positions, provenance, present, available, unused, frames, columns, references, reach, params)
+        if not from_structure:
+            break
+        # lost traces found again where their measured neighbours say, then grown like gap ends, until none is
+        spare = np.nonzero(available)[0]
+        frames, columns, index = _on_structure(positions, provenance == Provenance.MEASURED, unused.positions[spare],
+                                               unused.frame_of_point()[spare], pairs, rest, reach, params)
+        if not len(frames):
+            break
+        take(frames, columns, spare[index])
+        present[frames, columns] = True
+        frames, columns, references = _new_gap_ends(present, frames, columns)
+    return traces.replace(positions=positions, provenance=provenance), _subset(unused, available)
+
+
+def _grow_from_ends(positions: np.ndarray, provenance: np.ndarray, present: np.ndarray, available: np.ndarray,
+                    unused: UnlabeledFrames, frames: np.ndarray, columns: np.ndarray, references: np.ndarray,
+                    reach: RopeReach, params: UnusedParams) -> None:
+    """Eq. 3.9 from the gap ends ``(frames, columns)`` next to ``references``, round after round until nothing
+    is added; updates the arrays in place (``available (P,)`` marks the unused locations not yet taken).
+
+    Only the first round looks at every given end. An end that is not
+    filled in a round never is later: its candidates only lose locations to
+    other ends, its prediction only gains a sample to go by, and a rope
+    neighbour once present only vetoes more; so later rounds look only at
+    the ends that the samples just added are the reference of.
+    """
+    offsets = unused.frame_offsets
+    measured = provenance == Provenance.MEASURED
+    pairs, rest = reach.segments
+    rope_of = reach.rope_of
     for _ in range(params.max_rounds):
         slot, point = _points_in_frames(offsets, frames)
         keep = available[point]
@@ -272,6 +427,12 @@ def add_unused(
         best = np.full(len(frames), np.inf)
         np.minimum.at(best, slot[known], error[known])
         keep = ~known | (error <= best[slot])
+        # nor a location on a lost trace of another rope's shell and off its own: at a pass of two ropes'
+        # markers, with its own hidden, an end took the other's and followed it (dangling-ropes seeds 5, 52)
+        frame_index, column = frames[slot], columns[slot]
+        shells = _on_shells(positions, measured, frame_index, unused.positions[point], pairs, rest, params.alpha)
+        rival = _lost_on_other_ropes(present, rope_of, frame_index, column)
+        keep &= ~((rival & shells).any(axis=1) & ~shells[np.arange(len(slot)), column])
         slot, point, distance = slot[keep], point[keep], distance[keep]
         added_frames, added_columns = [], []
         for index in np.argsort(distance, kind="stable").tolist():  # eq. 3.9: nearest pairs first, each used once
@@ -288,7 +449,6 @@ def add_unused(
         if not added_frames:
             break
         frames, columns, references = _new_gap_ends(present, np.array(added_frames), np.array(added_columns))
-    return traces.replace(positions=positions, provenance=provenance), _subset(unused, available)
 
 
 def _by_frame(frames: np.ndarray, positions: np.ndarray, n_frames: int, meta: CaptureMeta) -> UnlabeledFrames:

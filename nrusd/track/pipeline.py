@@ -394,7 +394,8 @@ def repair_ropes(
 
     Each round: swaps (3.4.2), rope ends moved into lost middles and runs
     that bridge another trace's gap moved into it, switches at passes and
-    jumps to the unused data, unused data added back (3.4.4),
+    jumps to the unused data, unused data added back (3.4.4; from the second
+    round on, lost traces are also found again by their rope neighbours),
     gaps filled (3.4.3), then :func:`check_ropes`. It stops when every rope
     converges, when a round changes nothing, or after ``params.max_rounds``;
     each new round starts from the measured and recovered samples again.
@@ -442,7 +443,9 @@ def repair_ropes(
             switched_traces[name] = int((~same.all(axis=(0, 2))).sum())  # traces changed
             traces, unused, held_back = switched.traces, switched.unused, switched.held_back
         n_before = unused.n_points
-        traces, unused = add_unused(traces, unused, structure, params.unused, estimate=estimate)
+        # lost traces are found again by their rope neighbours once a round of switches has had its say: a
+        # rope end on the marker two along must first go back to its own, else that marker looks lost (ribbon seed 11)
+        traces, unused = add_unused(traces, unused, structure, params.unused, estimate=estimate, from_structure=rounds > 1)
         added = n_before - unused.n_points
         kept = traces
         traces = fill_gaps(traces, structure, params.gaps)
