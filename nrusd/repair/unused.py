@@ -259,8 +259,7 @@ def _on_shells(positions: np.ndarray, measured: np.ndarray, frames: np.ndarray, 
 
 
 def _on_structure(positions: np.ndarray, measured: np.ndarray, locations: np.ndarray, location_frames: np.ndarray,
-                  pairs: np.ndarray, rest: np.ndarray, reach: RopeReach,
-                  params: UnusedParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                  reach: RopeReach, params: UnusedParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(frames, columns, indices into ``locations``): unused locations where a lost rope trace's segments hold.
 
     A rope trace lost for long has neither a gap end near its marker nor a
@@ -277,6 +276,7 @@ def _on_structure(positions: np.ndarray, measured: np.ndarray, locations: np.nda
     ``min_structure_run`` frames. What follows grows from there like a gap end.
     """
     empty = np.zeros(0, dtype=np.int64)
+    pairs, rest = reach.segments
     if params.min_structure_run == 0 or not len(locations) or not len(pairs):
         return empty, empty, empty
     present = ~np.isnan(positions[..., 0])
@@ -364,9 +364,10 @@ def add_unused(
             f"unused points span {unused.n_frames} frames but the traces {traces.n_frames}")
     positions = traces.positions.copy()
     provenance = traces.provenance.copy()
-    pairs, rest = structure.segments()
     reach = RopeReach(structure, traces.n_markers, params.alpha)
+    pairs, rest = reach.segments
     available = np.ones(unused.n_points, bool)
+    location_frames = unused.frame_of_point()
     limit = (1.0 + params.alpha) * rest
 
     def take(frames: np.ndarray, columns: np.ndarray, points: np.ndarray) -> None:
@@ -376,7 +377,7 @@ def add_unused(
 
     if estimate is not None and params.max_fill_error > 0 and len(pairs):
         spare = np.nonzero(available)[0]
-        frames, columns, index = _along_fill(positions, estimate, unused.positions[spare], unused.frame_of_point()[spare],
+        frames, columns, index = _along_fill(positions, estimate, unused.positions[spare], location_frames[spare],
                                              pairs, limit, params)
         take(frames, columns, spare[index])
     present = provenance != Provenance.MISSING
@@ -388,7 +389,7 @@ def add_unused(
         # lost traces found again where their measured neighbours say, then grown like gap ends, until none is
         spare = np.nonzero(available)[0]
         frames, columns, index = _on_structure(positions, provenance == Provenance.MEASURED, unused.positions[spare],
-                                               unused.frame_of_point()[spare], pairs, rest, reach, params)
+                                               location_frames[spare], reach, params)
         if not len(frames):
             break
         take(frames, columns, spare[index])
