@@ -55,10 +55,15 @@ def test_unlabeled_frames_reject_non_finite(bad):
         UnlabeledFrames(positions=positions, frame_offsets=np.array([0, 3]), meta=META)
 
 
-def test_traces_reject_partial_nan_and_inconsistent_provenance():
+@pytest.mark.parametrize("axes", [[0], [2], [1, 2], [0, 2]])
+def test_traces_reject_partial_nan_and_inconsistent_provenance(axes):
     positions = np.zeros((2, 1, 3))
-    positions[0, 0, 0] = np.nan
+    positions[0, 0, axes] = np.nan
     with pytest.raises(CaptureContentError, match="all of x, y and z"):
+        LabeledTraces.from_positions(positions, META)
+    positions[0, 0] = np.nan
+    positions[1, 0, axes[0]] = np.inf  # a gap is fine, an infinite coordinate is not
+    with pytest.raises(CaptureContentError, match="NaN or inf"):
         LabeledTraces.from_positions(positions, META)
     with pytest.raises(CaptureContentError, match="MISSING exactly"):
         LabeledTraces(positions=np.zeros((2, 1, 3)), provenance=np.zeros((2, 1)), meta=META)

@@ -261,13 +261,13 @@ def test_a_found_markers_split_duplicate_is_not_taken_for_its_lost_neighbour(rop
 
 
 def test_a_gap_end_leaves_a_location_where_another_ropes_lost_end_would_be():
-    # rope A's end, its neighbour gone too, would grow on to a location 1 mm on from its last sample; that
-    # location is also where rope B's lost end hangs from B's measured anchor, and off A's own rope
+    # rope A's end would grow on to a location 1 mm on from its last sample; that location is also where rope
+    # B's lost end hangs from B's measured anchor, and off A's own shell (0.15 m from A's anchor, rest 0.2 m)
     n_frames = 40
     meta = CaptureMeta(rate=100.0, source_format="synthetic")
     positions = np.full((n_frames, 4, 3), np.nan)
     path = np.column_stack([0.001 * np.arange(n_frames), np.full(n_frames, 1.8), np.zeros(n_frames)])
-    positions[:20, 0] = [0.0, 2.0, 0.0]
+    positions[:, 0] = [0.0, 1.95, 0.0]
     positions[:20, 1] = path[:20]
     positions[:, 2] = [0.221, 1.8, 0.0]  # B's anchor: the path lies 0.182-0.201 m from it, on B's end's shell
     structure = RopeStructure((np.array([0, 1]), np.array([2, 3])), (np.array([0.2]), np.array([0.2])))
@@ -275,6 +275,11 @@ def test_a_gap_end_leaves_a_location_where_another_ropes_lost_end_would_be():
     no_seeds = UnusedParams(min_structure_run=0)
     found, left = add_unused(LabeledTraces.from_positions(positions, meta), unused, structure, no_seeds)
     assert (found.provenance[20:, 1] == Provenance.MISSING).all() and left.n_points == unused.n_points
+    # with A's anchor unseen A's end has no shell to be off: it grows on (dangling-ropes seed 74)
+    unanchored = positions.copy()
+    unanchored[20:, 0] = np.nan
+    found, left = add_unused(LabeledTraces.from_positions(unanchored, meta), unused, structure, no_seeds)
+    assert (found.provenance[20:, 1] == Provenance.RECOVERED_UNUSED).all() and left.n_points == 0
     # with B's anchor unseen there is no other rope's end to be: A's end grows on
     positions[20:, 2] = np.nan
     found, left = add_unused(LabeledTraces.from_positions(positions, meta), unused, structure, no_seeds)

@@ -69,16 +69,13 @@ class CaptureMeta:
 
 
 def _check_positions(positions: np.ndarray, what: str, allow_nan: bool) -> None:
-    finite = np.isfinite(positions)
-    if allow_nan:
-        nan_rows = np.isnan(positions).any(axis=-1)
-        require(
-            bool(np.all(np.isnan(positions)[nan_rows])),
-            CaptureContentError,
-            f"{what}: a gap must be NaN in all of x, y and z",
-        )
-        finite = finite | np.isnan(positions)
-    require(bool(finite.all()), CaptureContentError, f"{what}: coordinates contain NaN or inf")
+    if not allow_nan:
+        require(bool(np.isfinite(positions).all()), CaptureContentError, f"{what}: coordinates contain NaN or inf")
+        return
+    nan = np.isnan(positions)
+    x, y, z = nan[..., 0], nan[..., 1], nan[..., 2]
+    require(bool(((x == y) & (y == z)).all()), CaptureContentError, f"{what}: a gap must be NaN in all of x, y and z")
+    require(not bool(np.isinf(positions).any()), CaptureContentError, f"{what}: coordinates contain NaN or inf")
 
 
 @dataclass(frozen=True)

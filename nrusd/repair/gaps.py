@@ -473,8 +473,14 @@ class _GapFiller:
             self.order[rope] = np.arange(len(rope))
         self.ropes = structure.ropes
         self.present = self.provenance != Provenance.MISSING
-        # each rope's samples again, contiguous, so the long windows of the rope's joint motion are cheap to cut out
-        self.rope_positions = [self.positions[:, rope] for rope in structure.ropes]
+        # each rope's samples again, contiguous, so the long windows of the rope's joint motion are cheap to cut
+        # out: (R, F, K, 3) for R ropes of at most K markers, rope_columns (R, K) their traces, -1 and NaN padded
+        longest = max([0] + [len(rope) for rope in structure.ropes])
+        self.rope_columns = np.full((len(structure.ropes), longest), -1, dtype=np.int64)
+        for rope_index, rope in enumerate(structure.ropes):
+            self.rope_columns[rope_index, : len(rope)] = rope
+        self.rope_positions = np.where((self.rope_columns >= 0)[None, :, :, None],
+                                       self.positions[:, np.maximum(self.rope_columns, 0)], np.nan).transpose(1, 0, 2, 3).copy()
         # n_missing[m, f]: missing samples of trace m before frame f, so any run of frames is checked in O(1)
         self.n_missing = np.zeros((traces.n_markers, self.n_frames + 1), dtype=np.int64)
         self.n_missing[:, 1:] = np.cumsum(~self.present.T, axis=1)
@@ -501,7 +507,7 @@ class _GapFiller:
     def copy_to_rope(self, rows: slice, column: int) -> None:
         """Bring the rope's copy of ``column`` up to date over ``rows``."""
         if self.rope_of[column] >= 0:
-            self.rope_positions[self.rope_of[column]][rows, self.order[column]] = self.positions[rows, column]
+            self.rope_positions[self.rope_of[column], rows, self.order[column]] = self.positions[rows, column]
 
     def is_present(self, columns: np.ndarray, first: np.ndarray, last: np.ndarray) -> np.ndarray:
         """Whether each trace of ``columns`` has every sample over frames ``first..last`` (broadcast int arrays)."""
@@ -729,22 +735,23 @@ class _GapFiller:
         # the rope's recent joint motion, not the whole session's: patterns change over a capture
         reach = max(3 * length, 100)
         window = np.arange(-reach, length + reach)
-        for rope_index in np.unique(self.rope_of[columns]):
-            rope = self.ropes[rope_index]
-            members = np.nonzero(self.rope_of[columns] == rope_index)[0]
-            target = self.order[columns[members]]
-            included = self.is_present(rope[None, :], starts[members, None], starts[members, None] + length - 1)
-            included[np.arange(len(members)), target] = True
-            enough = included.sum(axis=1) >= 3  # the target and at least two donors
-            if not enough.any():
-                continue
-            members, target, included = members[enough], target[enough], included[enough]
-            # members at the same frames of one rope (a gap and its neighbour probes) share one window
-            window_starts, window_of = np.unique(starts[members], return_inverse=True)
-            rows = window_starts[:, None] + window
-            windows = self.rope_positions[rope_index][np.clip(rows, 0, self.n_frames - 1)]  # (n, W, R, 3)
-            windows[(rows < 0) | (rows >= self.n_frames)] = np.nan
-            estimate[members] = _pca_fill_batch(windows, window_of.ravel(), target, included, reach, reach + length)
+        rope_index = self.rope_of[columns]
+        mates = self.rope_columns[rope_index]  # (B, K) the rope's traces, -1 padded
+        target = self.order[columns]
+        included = (mates >= 0) & self.is_present(np.maximum(mates, 0), starts[:, None], starts[:, None] + length - 1)
+        included[np.arange(len(columns)), target] = True
+        members = np.nonzero(included.sum(axis=1) >= 3)[0]  # the target and at least two donors
+        if not len(members):
+            return estimate
+        # members at the same frames of one rope (a gap and its neighbour probes) share one window; every rope's
+        # windows go in one batch
+        keys, window_of = np.unique(rope_index[members] * self.n_frames + starts[members], return_inverse=True)
+        window_rope, window_start = np.divmod(keys, self.n_frames)
+        rows = window_start[:, None] + window
+        windows = self.rope_positions[window_rope[:, None], np.clip(rows, 0, self.n_frames - 1)]  # (n, W, K, 3)
+        windows[(rows < 0) | (rows >= self.n_frames)] = np.nan
+        estimate[members] = _pca_fill_batch(windows, window_of.ravel(), target[members], included[members], reach,
+                                            reach + length)
         return estimate
 
     def held_splines(self, columns: np.ndarray, starts: np.ndarray, length: int, degrees: tuple[int, ...] = (3,)) -> np.ndarray:

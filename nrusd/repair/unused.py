@@ -238,6 +238,15 @@ def _lost_on_other_ropes(present: np.ndarray, rope_of: np.ndarray, frames: np.nd
     return ~present[frames] & (rope_of[None, :] >= 0) & (rope_of[None, :] != rope_of[columns][:, None])
 
 
+def _beside_measured(measured: np.ndarray, pairs: np.ndarray) -> np.ndarray:
+    """(F, M) bool: the samples with a measured rope neighbour (``measured (F, M)``, segments ``pairs (S, 2)``)."""
+    beside = np.zeros_like(measured)
+    for a, b in pairs:
+        beside[:, a] |= measured[:, b]
+        beside[:, b] |= measured[:, a]
+    return beside
+
+
 def _on_shells(positions: np.ndarray, measured: np.ndarray, frames: np.ndarray, points: np.ndarray, pairs: np.ndarray,
                rest: np.ndarray, alpha: float) -> np.ndarray:
     """(N, M) bool: ``points (N, 3)`` in ``frames (N,)`` would keep every segment to a measured rope neighbour
@@ -247,14 +256,16 @@ def _on_shells(positions: np.ndarray, measured: np.ndarray, frames: np.ndarray, 
     this shell is where a lost marker is; eq. 3.4 alone bounds it only from
     above.
     """
-    n_fit = np.zeros((len(points), positions.shape[1]), dtype=np.int64)
-    n_measured = np.zeros_like(n_fit)
-    for (a, b), length in zip(pairs, rest):
-        for own, other in ((a, b), (b, a)):
-            distance = np.linalg.norm(points - positions[frames, other], axis=-1)  # NaN where other is missing
-            known = measured[frames, other]
-            n_measured[:, own] += known
-            n_fit[:, own] += known & ((1.0 - alpha) * length < distance) & (distance <= (1.0 + alpha) * length)
+    own = np.concatenate([pairs[:, 0], pairs[:, 1]])  # (2S,): each segment seen from both of its ends
+    other = np.concatenate([pairs[:, 1], pairs[:, 0]])
+    length = np.concatenate([rest, rest])
+    offset = points[:, None] - positions[frames[:, None], other]  # (N, 2S, 3), NaN where other is missing
+    distance = np.sqrt(np.einsum("nsi,nsi->ns", offset, offset))
+    known = measured[frames[:, None], other]
+    fit = known & ((1.0 - alpha) * length < distance) & (distance <= (1.0 + alpha) * length)
+    ends = np.zeros((len(own), positions.shape[1]))  # (2S, M): which trace each seen segment belongs to
+    ends[np.arange(len(own)), own] = 1.0
+    n_measured, n_fit = known @ ends, fit @ ends
     return (n_measured > 0) & (n_fit == n_measured)
 
 
@@ -280,10 +291,7 @@ def _on_structure(positions: np.ndarray, measured: np.ndarray, locations: np.nda
     if params.min_structure_run == 0 or not len(locations) or not len(pairs):
         return empty, empty, empty
     present = ~np.isnan(positions[..., 0])
-    asking = np.zeros(positions.shape[:2], dtype=bool)  # gap samples beside a measured rope neighbour
-    for a, b in pairs:
-        asking[:, a] |= ~present[:, a] & measured[:, b]
-        asking[:, b] |= ~present[:, b] & measured[:, a]
+    asking = ~present & _beside_measured(measured, pairs)  # gap samples beside a measured rope neighbour
     offered = np.nonzero(asking.any(axis=1)[location_frames])[0]
     if not len(offered):
         return empty, empty, empty
@@ -414,6 +422,7 @@ def _grow_from_ends(positions: np.ndarray, provenance: np.ndarray, present: np.n
     measured = provenance == Provenance.MEASURED
     pairs, rest = reach.segments
     rope_of = reach.rope_of
+    anchored = _beside_measured(measured, pairs)
     for _ in range(params.max_rounds):
         slot, point = _points_in_frames(offsets, frames)
         keep = available[point]
@@ -429,11 +438,15 @@ def _grow_from_ends(positions: np.ndarray, provenance: np.ndarray, present: np.n
         np.minimum.at(best, slot[known], error[known])
         keep = ~known | (error <= best[slot])
         # nor a location on a lost trace of another rope's shell and off its own: at a pass of two ropes'
-        # markers, with its own hidden, an end took the other's and followed it (dangling-ropes seeds 5, 52)
+        # markers, with its own hidden, an end took the other's and followed it (dangling-ropes seeds 5, 52).
+        # An end with no measured rope neighbour has no shell to be off (dangling-ropes seed 74: a rope's end,
+        # its neighbour lost, could not take its own marker back beside another rope's lost one)
         frame_index, column = frames[slot], columns[slot]
-        shells = _on_shells(positions, measured, frame_index, unused.positions[point], pairs, rest, params.alpha)
         rival = _lost_on_other_ropes(present, rope_of, frame_index, column)
-        keep &= ~((rival & shells).any(axis=1) & ~shells[np.arange(len(slot)), column])
+        asked = np.nonzero(keep & rival.any(axis=1) & anchored[frame_index, column])[0]
+        shells = _on_shells(positions, measured, frame_index[asked], unused.positions[point[asked]], pairs, rest,
+                            params.alpha)
+        keep[asked] &= ~((rival[asked] & shells).any(axis=1) & ~shells[np.arange(len(asked)), column[asked]])
         slot, point, distance = slot[keep], point[keep], distance[keep]
         added_frames, added_columns = [], []
         for index in np.argsort(distance, kind="stable").tolist():  # eq. 3.9: nearest pairs first, each used once
@@ -784,11 +797,10 @@ def switch_at_passes(
         """The marker of ``col``'s run that stops at ``end`` is still there, and would stretch the rope."""
         if end >= n_frames or end < 2:
             return False
-        predicted = switcher.predicted(end, col)
-        there = [p for p in switcher.locations(end)
-                 if np.linalg.norm(locations.positions[p] - predicted) <= params.max_prediction_error
-                 and np.linalg.norm(locations.positions[p] - positions[end - 1, col]) <= params.max_distance]
-        return bool(there) and not any(switcher.fits(end, col, locations.positions[p]) for p in there)
+        points = locations.positions[locations.frame_offsets[end] : locations.frame_offsets[end + 1]]
+        there = points[(np.linalg.norm(points - switcher.predicted(end, col), axis=-1) <= params.max_prediction_error)
+                       & (np.linalg.norm(points - positions[end - 1, col], axis=-1) <= params.max_distance)]
+        return len(there) > 0 and not any(switcher.fits(end, col, point) for point in there)
 
     # runs of three or more samples that stop before the session does, at frame `end`
     end_frame, end_column = np.nonzero(present[2:-1] & present[1:-2] & present[:-3] & ~present[3:]
@@ -940,10 +952,11 @@ def hand_over_bridging_runs(
             continue  # both sides must carry the trace into the gap
         forward = 2.0 * positions[start - 1, col] - positions[start - 2, col]
         backward = 2.0 * positions[stop, col] - positions[stop + 1, col]
-        for other in columns[present[start:stop, columns].all(axis=0)].tolist():
-            if (other == col or np.linalg.norm(positions[start, other] - forward) > params.max_prediction_error
-                    or np.linalg.norm(positions[stop - 1, other] - backward) > params.max_prediction_error
-                    or not (enters_by_jump(other, start, 1) and enters_by_jump(other, stop - 1, -1))):
+        others = columns[present[start:stop, columns].all(axis=0) & (columns != col)]
+        carried = ((np.linalg.norm(positions[start, others] - forward, axis=-1) <= params.max_prediction_error)
+                   & (np.linalg.norm(positions[stop - 1, others] - backward, axis=-1) <= params.max_prediction_error))
+        for other in others[carried].tolist():
+            if not (enters_by_jump(other, start, 1) and enters_by_jump(other, stop - 1, -1)):
                 continue
             rows = slice(start, stop)
             codes = provenance[rows, other]

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -55,11 +56,19 @@ class RopeStructure:
         return rope_of
 
     def segments(self) -> tuple[np.ndarray, np.ndarray]:
-        """((S, 2) int64 trace-column pairs of consecutive markers, (S,) float64 rest lengths)."""
+        """((S, 2) int64 trace-column pairs of consecutive markers, (S,) float64 rest lengths); read-only."""
+        return self._segments
+
+    @cached_property
+    def _segments(self) -> tuple[np.ndarray, np.ndarray]:
         pairs = [np.stack([rope[:-1], rope[1:]], axis=1) for rope in self.ropes if len(rope) > 1]
-        if not pairs:
-            return np.zeros((0, 2), np.int64), np.zeros(0)
-        return np.concatenate(pairs), np.concatenate([l for l in self.rest_lengths if len(l)])
+        if pairs:
+            table = np.concatenate(pairs), np.concatenate([l for l in self.rest_lengths if len(l)])
+        else:
+            table = np.zeros((0, 2), np.int64), np.zeros(0)
+        for array in table:
+            array.setflags(write=False)
+        return table
 
     @classmethod
     def from_positions(cls, ropes: list[np.ndarray], rest_positions: np.ndarray) -> RopeStructure:
