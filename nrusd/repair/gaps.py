@@ -471,7 +471,6 @@ class _GapFiller:
         self.order = np.full(traces.n_markers, -1, dtype=np.int64)
         for rope in structure.ropes:
             self.order[rope] = np.arange(len(rope))
-        self.ropes = structure.ropes
         self.present = self.provenance != Provenance.MISSING
         # each rope's samples again, contiguous, so the long windows of the rope's joint motion are cheap to cut
         # out: (R, F, K, 3) for R ropes of at most K markers, rope_columns (R, K) their traces, -1 and NaN padded

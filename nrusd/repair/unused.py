@@ -797,7 +797,7 @@ def switch_at_passes(
         """The marker of ``col``'s run that stops at ``end`` is still there, and would stretch the rope."""
         if end >= n_frames or end < 2:
             return False
-        points = locations.positions[locations.frame_offsets[end] : locations.frame_offsets[end + 1]]
+        points = locations.frame(end)
         there = points[(np.linalg.norm(points - switcher.predicted(end, col), axis=-1) <= params.max_prediction_error)
                        & (np.linalg.norm(points - positions[end - 1, col], axis=-1) <= params.max_distance)]
         return len(there) > 0 and not any(switcher.fits(end, col, point) for point in there)
