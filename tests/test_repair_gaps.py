@@ -288,6 +288,30 @@ def test_blend_ignores_an_estimate_that_cannot_fill_the_gap_and_probes_it_cannot
     np.testing.assert_array_equal(blend_by_probes(found, truth), found["neighbour"][0])
 
 
+def test_blend_of_a_batch_is_the_blend_of_each_gap_alone():
+    # gaps blended together: a gap with fewer probes has NaN rows for the rest, an estimate it cannot fill is NaN
+    # there only; each comes out as blended alone, the no-probe fallback too
+    rng = np.random.default_rng(3)
+    length, n_probes = 9, 6
+    gaps = []
+    for n in (6, 3, 0):
+        found = {name: rng.normal(scale=0.01, size=(1 + n, length, 3)) for name in
+                 ("neighbour", "midpoint", "spline", "spline+neighbours", "rigid")}
+        truth = rng.normal(scale=0.01, size=(1 + n, length, 3))
+        gaps.append((found, truth))
+    gaps[1][0]["rigid"][0] = np.nan
+    gaps[2][0]["neighbour"][0] = np.nan
+
+    def padded(values):
+        return np.concatenate([values, np.full((1 + n_probes - len(values), length, 3), np.nan)])
+
+    batch = {name: np.stack([padded(found[name]) for found, _ in gaps]) for name in gaps[0][0]}
+    blended = blend_by_probes(batch, np.stack([padded(truth) for _, truth in gaps]))
+    for (found, truth), together in zip(gaps, blended):
+        np.testing.assert_allclose(together, blend_by_probes(found, truth), rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(blended[2], gaps[2][0]["midpoint"][0])  # no probe, no neighbour estimate: midpoint
+
+
 def test_neighbour_share_is_the_probes_least_squares_fit_left_one_out():
     rng = np.random.default_rng(5)
     n_probes, length = 6, 12

@@ -529,6 +529,22 @@ def test_frame_search_finds_the_nearest_free_location_within_the_radius_as_a_kd_
         np.testing.assert_allclose(distances, distance[within], atol=1e-12)
 
 
+def test_frame_search_breaks_ties_by_location_index_and_reaches_the_radius_exactly():
+    from nrusd.track.frame_loop import _nearest_claims
+
+    # locations 0 and 3 lie as far from trace 0 on either side (3 first in x), 1 exactly one radius along x
+    # from trace 1, 2 one radius along y from trace 2
+    locations = np.array([[0.28125, 0.0, 0.0], [0.5625, 0.5, 0.5], [1.0, 0.5625, 0.5], [0.21875, 0.0, 0.0]])
+    predicted = np.array([[0.25, 0.0, 0.0], [0.5, 0.5, 0.5], [1.0, 0.5, 0.5], [np.nan, 0.0, 0.0]])
+    radius = np.full(4, 0.0625)  # exact in binary, as are the offsets
+    traces, points, _ = _nearest_claims(locations, predicted, radius, np.arange(4), np.zeros(4, dtype=bool))
+    np.testing.assert_array_equal(traces, [0, 1, 2])  # a trace with no prediction claims nothing
+    np.testing.assert_array_equal(points, [0, 1, 2])  # the lower index of two locations as near
+    taken = np.array([True, False, False, False])
+    traces, points, _ = _nearest_claims(locations, predicted, radius, np.arange(4), taken)
+    assert points[0] == 3
+
+
 def test_conflict_assignment_gives_the_losing_trace_another_location_in_its_neighbourhood():
     meta = CaptureMeta(rate=RATE)
     # two still markers 3 cm apart; the last frame's locations: one both traces are nearest to,

@@ -61,6 +61,7 @@ from nrusd.capture.model import LabeledTraces, Provenance
 from nrusd.errors import ParameterError, require
 from nrusd.repair.stretch import check_alpha, limit_stretch
 from nrusd.rope.structure import RopeStructure
+from nrusd.vectors import norms
 
 METHODS = ("constrained", "midpoint")
 
@@ -216,7 +217,7 @@ SPLINE_KNOTS = 20
 
 
 def _unit(vectors: np.ndarray) -> np.ndarray:
-    norm = np.linalg.norm(vectors, axis=-1, keepdims=True)
+    norm = norms(vectors)[..., None]
     return vectors / np.where(norm > 0, norm, 1.0)
 
 
@@ -317,7 +318,7 @@ def _circle_points(a: np.ndarray, b: np.ndarray, dist_a: np.ndarray, dist_b: np.
     not meet, the nearest point on the axis (or its extension) is used.
     """
     axis = b - a
-    span = np.linalg.norm(axis, axis=-1)
+    span = norms(axis)
     d = axis / np.where(span > 0, span, 1.0)[..., None]
     along = (span**2 + dist_a**2 - dist_b**2) / np.where(span > 0, 2 * span, 1.0)
     along = np.clip(along, -dist_a, dist_a)
@@ -330,7 +331,7 @@ def _triangle_plane(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndar
     """In-plane axes (..., 2, 3), unit normal (..., 3) and in-plane coordinates (..., 3, 2) of centred triangles (..., 3, 3)."""
     first = _unit(points[..., 1, :] - points[..., 0, :])
     normal = np.cross(first, points[..., 2, :] - points[..., 0, :])
-    straight = np.linalg.norm(normal, axis=-1) <= 1e-15
+    straight = norms(normal) <= 1e-15
     if straight.any():  # a straight triangle spans no plane: any normal of its line will do (Kabsch is not unique then either)
         normal[straight] = np.cross(first[straight], np.eye(3)[np.argmin(np.abs(first[straight]), axis=-1)])
     normal = _unit(normal)
@@ -385,31 +386,34 @@ def fit_neighbour_share(spline: np.ndarray, corrected: np.ndarray, truth: np.nda
 
     Parameters
     ----------
-    spline, corrected : (1 + P, L, 3) float
-        Row 0 the gap, rows 1..P its probe gaps; metres, NaN rows where not possible.
-    truth : (1 + P, L, 3) float
+    spline, corrected : (..., 1 + P, L, 3) float
+        Per gap, row 0 the gap, rows 1..P its probe gaps; metres, NaN rows where not possible.
+    truth : (..., 1 + P, L, 3) float
         The probes' true positions (row 0 is not read).
 
     Returns
     -------
-    (1 + P, L, 3) float
+    (..., 1 + P, L, 3) float
         ``spline + beta (corrected - spline)``: the gap with the share fitted
         on all usable probes, each probe with the share fitted on the others.
     """
     correction = corrected - spline
-    usable = ~np.isnan(correction[1:]).any(axis=(1, 2)) & ~np.isnan(spline[1:] - truth[1:]).any(axis=(1, 2))
-    correction_probes = np.where(usable[:, None, None], correction[1:], 0.0)
-    miss = np.where(usable[:, None, None], truth[1:] - spline[1:], 0.0)
-    covariance = np.einsum("pli,pli->p", miss, correction_probes)  # (P,) per probe, summed below
-    power = np.einsum("pli,pli->p", correction_probes, correction_probes)
+    probes = (Ellipsis, slice(1, None), slice(None), slice(None))  # rows 1..P
+    usable = ~np.isnan(correction[probes]).any(axis=(-2, -1)) & ~np.isnan(spline[probes] - truth[probes]).any(axis=(-2, -1))
+    correction_probes = np.where(usable[..., None, None], correction[probes], 0.0)
+    miss = np.where(usable[..., None, None], truth[probes] - spline[probes], 0.0)
+    covariance = (miss * correction_probes).sum(axis=(-2, -1))  # (..., P) per probe, summed below
+    power = (correction_probes * correction_probes).sum(axis=(-2, -1))
+    total_covariance, total_power = covariance.sum(axis=-1, keepdims=True), power.sum(axis=-1, keepdims=True)
     with np.errstate(invalid="ignore", divide="ignore"):  # no usable probe or no correction: no share
-        shares = np.r_[covariance.sum(), covariance.sum() - covariance] / np.r_[power.sum(), power.sum() - power]
+        shares = (np.concatenate([total_covariance, total_covariance - covariance], axis=-1)
+                  / np.concatenate([total_power, total_power - power], axis=-1))
     shares = np.clip(np.nan_to_num(shares, nan=0.0, posinf=0.0, neginf=0.0), 0.0, 1.0)
-    return spline + shares[:, None, None] * correction
+    return spline + shares[..., None, None] * correction
 
 
 def blend_by_probes(found: dict[str, np.ndarray], truth: np.ndarray) -> np.ndarray:
-    """One large gap's estimates blended frame by frame by their errors on its probe gaps (3.6).
+    """Large gaps' estimates blended frame by frame by their errors on each gap's probe gaps (3.6).
 
     Each estimate's error on the probes is taken at each frame of the gap,
     averaged over the probes and over the frame and its mirror image about
@@ -420,35 +424,50 @@ def blend_by_probes(found: dict[str, np.ndarray], truth: np.ndarray) -> np.ndarr
     rope's constraints know more; per-frame weights need not. Weights go with
     the inverse :data:`BLEND_POWER` power of those errors. The spline
     corrected by its neighbours enters with the share of the correction its
-    probes support (:func:`fit_neighbour_share`).
+    probes support (:func:`fit_neighbour_share`). An estimate that cannot
+    fill a gap has no weight there, nor does a probe that not every one of
+    the others can fill.
 
     Parameters
     ----------
-    found : dict of str to (1 + P, L, 3) float
-        Every estimate (:meth:`_GapFiller.estimates`): row 0 the gap, rows
-        1..P its probe gaps; metres, a NaN row where an estimate is not possible.
-        Must hold ``"spline"``; ``"spline+neighbours"`` is refitted if present.
-    truth : (1 + P, L, 3) float
+    found : dict of str to (..., 1 + P, L, 3) float
+        Every estimate (:meth:`_GapFiller.estimates`): per gap, row 0 the
+        gap, rows 1..P its probe gaps; metres, a NaN row where an estimate
+        is not possible (and for the probes a gap lacks). Must hold
+        ``"spline"``, which fills every gap; ``"spline+neighbours"`` is
+        refitted if present.
+    truth : (..., 1 + P, L, 3) float
         The probes' true positions (row 0 is not read).
 
     Returns
     -------
-    (L, 3) float64
-        The blend; with no probe every estimate could fill, the first
-        possible of the neighbour, midpoint and spline estimates alone.
+    (..., L, 3) float64
+        The blends; for a gap with no probe its estimates could fill, the
+        first possible of the neighbour, midpoint and spline estimates alone.
     """
     found = dict(found)
     if "spline+neighbours" in found:
         found["spline+neighbours"] = fit_neighbour_share(found["spline"], found["spline+neighbours"], truth)
-    names = [name for name, estimate in found.items() if not np.isnan(estimate[0]).any()]
-    stacked = np.stack([found[name] for name in names])  # (E, 1 + P, L, 3)
-    probes = 1 + np.nonzero(~np.isnan(stacked[:, 1:]).any(axis=(0, 2, 3)))[0]  # a probe counts when all could fill it
-    if len(probes) == 0:
-        return found[next(name for name in ("neighbour", "midpoint", "spline") if name in names)][0]
-    errors = np.linalg.norm(stacked[:, probes] - truth[probes], axis=-1).mean(axis=1)  # (E, L)
-    errors = np.maximum(0.5 * (errors + errors[:, ::-1]), 1e-12)
-    weights = (errors.min(axis=0) / errors) ** BLEND_POWER
-    return np.einsum("el,eli->li", weights / weights.sum(axis=0), stacked[:, 0])
+    names = list(found)
+    stacked = np.stack([found[name] for name in names])  # (E, ..., 1 + P, L, 3)
+    gap, probe_rows = stacked[..., 0, :, :], stacked[..., 1:, :, :]
+    possible = ~np.isnan(gap).any(axis=(-2, -1))  # (E, ...)
+    probes = ~(np.isnan(probe_rows).any(axis=(-2, -1)) & possible[..., None]).any(axis=0)  # (..., P): all could fill it
+    n_probes = probes.sum(axis=-1)
+    # masked sums over the probes add zeros where a probe is left out: the same sums as over the probes kept
+    misses = norms(probe_rows - truth[..., 1:, :, :])  # (E, ..., P, L)
+    with np.errstate(invalid="ignore", divide="ignore"):  # a gap with no probe is filled below
+        errors = np.where(probes[..., None], misses, 0.0).sum(axis=-2) / n_probes[..., None]  # (E, ..., L)
+        errors = np.where(possible[..., None], np.maximum(0.5 * (errors + errors[..., ::-1]), 1e-12), np.inf)
+        weights = (errors.min(axis=0) / errors) ** BLEND_POWER
+        blended = (weights / weights.sum(axis=0))[..., None] * np.where(possible[..., None, None], gap, 0.0)
+    blended = blended.sum(axis=0)
+    alone = n_probes == 0
+    if alone.any():
+        first = [names.index(name) for name in ("neighbour", "midpoint", "spline") if name in names]
+        pick = np.array(first)[np.argmax(possible[first], axis=0)]  # (...) the first possible estimate
+        blended[alone] = np.take_along_axis(gap, pick[None, ..., None, None], axis=0)[0][alone]
+    return blended
 
 
 class _GapFiller:
@@ -581,15 +600,22 @@ class _GapFiller:
             self.fill_extrapolated(gap)
         else:
             return
-        self.limit_gap_stretch(gap)
+        self.limit_gaps_stretch([gap])
 
-    def limit_gap_stretch(self, gap: Gap) -> None:
-        """Pull the gap's filled samples back towards their rope neighbours where they would stretch a segment (eq. 3.4)."""
-        rows = slice(gap.start, gap.stop)
-        movable = np.zeros((gap.length, self.positions.shape[1]), dtype=bool)
-        movable[:, gap.column] = True
-        limit_stretch(self.positions[rows], movable, self.structure, self.params.max_stretch)  # a view: in place
-        self.copy_to_rope(rows, gap.column)
+    def limit_gaps_stretch(self, gaps: list[Gap]) -> None:
+        """Pull the gaps' filled samples back towards their rope neighbours where they would stretch a segment (eq. 3.4).
+
+        Frame by frame, so gaps that do not read each other (:meth:`fill_all`) are limited as one.
+        """
+        frames = np.unique(np.concatenate([np.arange(gap.start, gap.stop) for gap in gaps]))
+        movable = np.zeros((len(frames), self.positions.shape[1]), dtype=bool)
+        for gap in gaps:
+            movable[np.searchsorted(frames, gap.start) : np.searchsorted(frames, gap.stop), gap.column] = True
+        points = self.positions[frames]
+        limit_stretch(points, movable, self.structure, self.params.max_stretch)
+        self.positions[frames] = points
+        for gap in gaps:
+            self.copy_to_rope(slice(gap.start, gap.stop), gap.column)
 
     def fill_linear(self, gap: Gap, code: Provenance) -> None:
         k, e = gap.start - 1, gap.stop
@@ -668,20 +694,22 @@ class _GapFiller:
                     self.fill_midpoint(gap)
                 else:
                     self.write(slice(gap.start, gap.stop), gap.column, estimate, Provenance.MIDPOINT)
-                self.limit_gap_stretch(gap)
+                self.limit_gaps_stretch([gap])
             return
         members = [[gap, *probes] for gap, probes in zip(gaps, self.probe_gaps(gaps))]
         columns = np.array([m.column for group in members for m in group])
         starts = np.array([m.start for group in members for m in group])
         found = self.estimates(columns, starts, length)
         truth = self.positions[starts[:, None] + np.arange(length), columns[:, None]]  # NaN for the gaps themselves
-        first = 0
-        for gap, group in zip(gaps, members):
-            rows = slice(first, first + len(group))
-            blended = blend_by_probes({name: estimate[rows] for name, estimate in found.items()}, truth[rows])
-            self.write(slice(gap.start, gap.stop), gap.column, blended, Provenance.MIDPOINT)
-            self.limit_gap_stretch(gap)
-            first += len(group)
+        # (gaps, 1 + n_probes) rows into the members, -1 (a NaN row) for the probes a gap lacks
+        sizes = np.array([len(group) for group in members])
+        slots = np.arange(1 + self.params.n_probes)
+        rows = np.where(slots < sizes[:, None], np.cumsum(sizes)[:, None] - sizes[:, None] + slots, -1)
+        padded = {name: np.concatenate([estimate, np.full((1, length, 3), np.nan)])[rows] for name, estimate in found.items()}
+        blended = blend_by_probes(padded, np.concatenate([truth, np.full((1, length, 3), np.nan)])[rows])
+        for gap, values in zip(gaps, blended):
+            self.write(slice(gap.start, gap.stop), gap.column, values, Provenance.MIDPOINT)
+        self.limit_gaps_stretch(gaps)
 
     def probe_gaps(self, gaps: list[Gap]) -> list[list[Gap]]:
         """Per gap, same-length gaps with known truth: same frames in the nearest neighbours, nearby frames in this trace."""
@@ -857,8 +885,8 @@ class _GapFiller:
             gap = np.arange(before + 1, before + 1 + length)
             offset = m[:, known] - a[:, known]
             local = np.einsum("gtij,gtj->gti", frame[:, known], offset)
-            dist_a = np.linalg.norm(offset, axis=-1)
-            dist_b = np.linalg.norm(m[:, known] - b[:, known], axis=-1)
+            dist_a = norms(offset)
+            dist_b = norms(m[:, known] - b[:, known])
             curves = _interpolate(_spline_weights(tuple((known - before - 1).tolist()), length),
                                   np.concatenate([local, dist_a[..., None], dist_b[..., None]], axis=-1))
             toward = np.einsum("gtji,gtj->gti", frame[:, gap], curves[..., :3])
@@ -957,13 +985,15 @@ def _pca_fill_batch(windows: np.ndarray, window_of: np.ndarray, target: np.ndarr
     n_batch = len(target)
     members = np.arange(n_batch)
     missing = np.isnan(windows[..., 0])  # (N, F, M)
-    complete = ~(missing[window_of] & included[:, None, :]).any(axis=-1)  # (G, F)
+    complete = ~(missing[window_of] @ included[:, :, None])[..., 0]  # (G, F): no included marker missing
     complete[:, start:stop] = False
     n_complete = complete.sum(axis=1)
     # moments over the complete frames as matrix products, about the first sample of each marker (so no precision
     # is lost to the distance from the origin, and a coordinate that never moves has exactly zero spread)
     origin = np.nan_to_num(windows[np.arange(n_windows)[:, None], np.argmax(~missing, axis=1), np.arange(n_markers)])  # (N, M, 3)
-    shifted = np.where(missing[..., None], 0.0, windows - origin[:, None]).reshape(n_windows, n_frames, n_markers * 3)
+    shifted = windows - origin[:, None]
+    shifted[missing] = 0.0
+    shifted = shifted.reshape(n_windows, n_frames, n_markers * 3)
     # members of a window usually share their complete frames, and then their moments: one set per distinct case
     firsts = np.unique(window_of, return_index=True)[1]
     own = ~(complete == complete[firsts[window_of]]).all(axis=1)
@@ -980,14 +1010,7 @@ def _pca_fill_batch(windows: np.ndarray, window_of: np.ndarray, target: np.ndarr
     coords = np.repeat(included, 3, axis=1)  # (G, 3M)
     # each marker's mean distance to the target over the frames both are present; the median over the
     # included others sets the scale of the weights
-    squared = 0.0
-    for axis in np.moveaxis(windows, -1, 0):  # (N, F, M) per axis: faster than reducing an axis of 3
-        squared = squared + (axis[window_of] - axis[window_of, :, target][:, :, None]) ** 2
-    squared[:, start:stop] = np.nan
-    distances = np.sqrt(squared)  # (G, F, M), NaN where either is missing
-    n_seen = distances.shape[1] - np.isnan(distances).sum(axis=1)
-    with np.errstate(invalid="ignore", divide="ignore"):  # a marker never seen with the target is excluded below
-        distance = np.nansum(distances, axis=1) / n_seen
+    distance = _mean_distances_to_target(windows, window_of, target, start, stop)  # (G, M)
     others = included & (np.arange(n_markers) != target[:, None]) & ~np.isnan(distance)
     ranked = np.sort(np.where(others, distance, np.inf), axis=1)
     n_others = np.maximum(others.sum(axis=1), 1)
@@ -1029,12 +1052,40 @@ def _pca_fill_batch(windows: np.ndarray, window_of: np.ndarray, target: np.ndarr
     return estimate
 
 
+@njit(cache=True)
+def _mean_distances_to_target(windows, window_of, target, start, stop):
+    """(G, M): each marker's mean distance to member ``g``'s target over the frames of its window, outside
+    ``start:stop``, where both are present; NaN where they never are (frames summed in order, as numpy's
+    reduction over them would)."""
+    n_frames, n_markers = windows.shape[1], windows.shape[2]
+    distance = np.empty((len(target), n_markers))
+    total = np.empty(n_markers)
+    count = np.empty(n_markers, dtype=np.int64)
+    for g in range(len(target)):
+        window, marker = windows[window_of[g]], target[g]
+        total[:] = 0.0
+        count[:] = 0
+        for f in range(n_frames):
+            if start <= f < stop:
+                continue
+            x, y, z = window[f, marker, 0], window[f, marker, 1], window[f, marker, 2]
+            for m in range(n_markers):
+                dx, dy, dz = window[f, m, 0] - x, window[f, m, 1] - y, window[f, m, 2] - z
+                d = np.sqrt(dx * dx + dy * dy + dz * dz)
+                if not np.isnan(d):
+                    total[m] += d
+                    count[m] += 1
+        for m in range(n_markers):
+            distance[g, m] = total[m] / count[m] if count[m] else np.nan
+    return distance
+
+
 def motion_ranges(positions: np.ndarray) -> np.ndarray:
     """(M,) float: diagonal of each trace's bounding box over its present samples, metres (0 if empty)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN traces give NaN, mapped to 0 below
         extent = np.nanmax(positions, axis=0) - np.nanmin(positions, axis=0)
-    return np.nan_to_num(np.linalg.norm(extent, axis=-1), nan=0.0)
+    return np.nan_to_num(norms(extent), nan=0.0)
 
 
 def order_gaps(gaps: list[Gap], positions: np.ndarray) -> list[Gap]:

@@ -11,6 +11,7 @@ import numpy as np
 
 from nrusd.errors import ParameterError, require
 from nrusd.rope.structure import RopeStructure
+from nrusd.vectors import norms
 
 
 def check_alpha(alpha: float, name: str = "alpha") -> None:
@@ -34,7 +35,7 @@ def segment_lengths(positions: np.ndarray, pairs: np.ndarray) -> np.ndarray:
     (..., S) float
         Segment lengths in metres; NaN where either marker is missing.
     """
-    return np.linalg.norm(positions[..., pairs[:, 0], :] - positions[..., pairs[:, 1], :], axis=-1)
+    return norms(positions[..., pairs[:, 0], :] - positions[..., pairs[:, 1], :])
 
 
 def stretch_ratios(positions: np.ndarray, structure: RopeStructure) -> np.ndarray:
@@ -126,7 +127,7 @@ class RopeReach:
             after = np.concatenate([after[:, 1:], np.full((len(points), 1), len(rope))], axis=1)
             for mate in (before, np.where(after < len(rope), after, -1)):
                 anchor = positions[frames[:, None], rope[np.maximum(mate, 0)]]  # (N, K, 3)
-                distance = np.linalg.norm(points[:, None] - anchor, axis=-1)
+                distance = norms(points[:, None] - anchor)
                 within[:, rope] &= (mate < 0) | (distance <= np.abs(reach[order] - reach[np.maximum(mate, 0)]))
         return within
 
@@ -142,7 +143,7 @@ class RopeReach:
                 for k in range(j + 1, len(rope)):
                     both = present[:, rope[j]] & present[:, rope[k]] & between_missing
                     if adjacent or k > j + 1:
-                        distance = np.linalg.norm(positions[both, rope[j]] - positions[both, rope[k]], axis=-1)
+                        distance = norms(positions[both, rope[j]] - positions[both, rope[k]])
                         rows = np.nonzero(both)[0][distance > reach[k] - reach[j]]
                         if len(rows):
                             found.append((rows, int(rope[j]), int(rope[k])))
@@ -206,7 +207,7 @@ def limit_stretch(positions: np.ndarray, movable: np.ndarray, structure: RopeStr
         changed = False
         for (a, b), most in zip(pairs, limit):
             offset = points[:, a] - points[:, b]
-            length = np.linalg.norm(offset, axis=-1)
+            length = norms(offset)
             total = weights[:, a] + weights[:, b]
             over = (np.nan_to_num(length, nan=0.0) > most) & (total > 0)
             if not over.any():

@@ -57,6 +57,7 @@ from nrusd.errors import ParameterError, require
 from nrusd.repair.gaps import find_gaps
 from nrusd.repair.stretch import are_segments_stretched, check_alpha
 from nrusd.rope.structure import RopeStructure
+from nrusd.vectors import norms
 
 METHODS = ("case", "brute")
 LOST = -2  # the partner of a stretch-onset event: any rope trace lost at that frame
@@ -128,7 +129,7 @@ def _close_pairs(positions: np.ndarray, columns: np.ndarray, min_dist: float) ->
             break  # the projections are sorted, so k + 1 apart they are farther still
         a, b = order[f, s], order[f, s + k]
         # the same distance as a full pairwise computation gives, bit for bit
-        close = np.linalg.norm(positions[f, columns[a]] - positions[f, columns[b]], axis=-1) < min_dist
+        close = norms(positions[f, columns[a]] - positions[f, columns[b]]) < min_dist
         frames.append(f[close])
         first.append(np.minimum(a, b)[close])
         second.append(np.maximum(a, b)[close])
@@ -220,7 +221,7 @@ def _exchange_start(positions: np.ndarray, pairs: np.ndarray, rest: np.ndarray, 
 
 def _crossing_frame(positions: np.ndarray, a: int, b: int, first: int, detected: int) -> int:
     """The frame after ``a`` and ``b`` came closest within ``first..detected``: where their labels most likely crossed."""
-    distance = np.linalg.norm(positions[first : detected + 1, a] - positions[first : detected + 1, b], axis=-1)
+    distance = norms(positions[first : detected + 1, a] - positions[first : detected + 1, b])
     if not np.isfinite(distance).any():
         return detected
     return min(first + int(np.nanargmin(distance)) + 1, detected)
@@ -508,8 +509,8 @@ def move_ends_into_lost_middles(traces: LabeledTraces, structure: RopeStructure,
                 if end in (before, after):
                     continue  # the end's own neighbour: its one segment is the lost marker's too
                 both = present[:, before] & present[:, after]
-                near = (np.linalg.norm(positions[:, end] - positions[:, before], axis=-1) <= rope_limit[place - 1]) & (
-                    np.linalg.norm(positions[:, end] - positions[:, after], axis=-1) <= rope_limit[place])
+                near = (norms(positions[:, end] - positions[:, before]) <= rope_limit[place - 1]) & (
+                    norms(positions[:, end] - positions[:, after]) <= rope_limit[place])
                 column = np.concatenate([[False], present[:, end], [False]])
                 starts = np.nonzero(column[1:] & ~column[:-1])[0]
                 stops = np.nonzero(~column[1:] & column[:-1])[0]

@@ -68,6 +68,7 @@ from nrusd.errors import CaptureContentError, ParameterError, require
 from nrusd.repair.gaps import find_gaps
 from nrusd.repair.stretch import RopeReach, check_alpha
 from nrusd.rope.structure import RopeStructure
+from nrusd.vectors import norms
 
 
 @dataclass(frozen=True)
@@ -156,7 +157,7 @@ def _prediction_error(positions: np.ndarray, frames: np.ndarray, columns: np.nda
     n_frames = len(positions)
     before = np.clip(2 * references - frames, 0, n_frames - 1)
     predicted = 2.0 * positions[references, columns] - positions[before, columns]  # eq. 3.1, s = 2
-    error = np.linalg.norm(candidates - predicted, axis=-1)
+    error = norms(candidates - predicted)
     error[np.abs(2 * references - frames - before) > 0] = np.nan
     return error
 
@@ -206,7 +207,7 @@ def _along_fill(positions: np.ndarray, estimate: np.ndarray, locations: np.ndarr
     for s, (a, b) in enumerate(pairs):  # eq. 3.4 (corrected) against the two neighbours
         for own, other in ((a, b), (b, a)):
             at = np.nonzero(column == own)[0]
-            keep[at[np.linalg.norm(location[at] - positions[frame_index[at], other], axis=-1) > limit[s]]] = False
+            keep[at[norms(location[at] - positions[frame_index[at], other]) > limit[s]]] = False
     frame_index, column, index, location = frame_index[keep], column[keep], index[keep], location[keep]
     if not len(column):
         return empty, empty, empty
@@ -223,7 +224,7 @@ def _long_runs(frame_index: np.ndarray, column: np.ndarray, index: np.ndarray, l
     order = np.lexsort((frame_index, column))
     frame_index, column, index, location = frame_index[order], column[order], index[order], location[order]
     linked = ((column[1:] == column[:-1]) & (frame_index[1:] == frame_index[:-1] + 1)
-              & (np.linalg.norm(location[1:] - location[:-1], axis=-1) <= max_step))
+              & (norms(location[1:] - location[:-1]) <= max_step))
     run = np.cumsum(np.concatenate([[True], ~linked])) - 1
     long_enough = np.bincount(run)[run] >= min_run
     return frame_index[long_enough], column[long_enough], index[long_enough]
@@ -327,7 +328,7 @@ def _on_structure(positions: np.ndarray, measured: np.ndarray, locations: np.nda
     offset = np.where((rope_of >= 0)[None, :, None], positions[frame_index] - locations[index][:, None], np.nan)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # a frame with no rope marker found: nothing is near
-        near_found = np.nanmin(np.linalg.norm(offset, axis=-1), axis=1)
+        near_found = np.nanmin(norms(offset), axis=1)
     alone &= ~(near_found <= params.min_pass_distance)
     frame_index, column, index = frame_index[alone], column[alone], index[alone]
     return _long_runs(frame_index, column, index, locations[index], params.min_jump, params.min_structure_run)
@@ -427,7 +428,7 @@ def _grow_from_ends(positions: np.ndarray, provenance: np.ndarray, present: np.n
         slot, point = _points_in_frames(offsets, frames)
         keep = available[point]
         slot, point = slot[keep], point[keep]
-        distance = np.linalg.norm(unused.positions[point] - positions[references[slot], columns[slot]], axis=-1)
+        distance = norms(unused.positions[point] - positions[references[slot], columns[slot]])
         near = distance <= params.max_distance
         error = _prediction_error(positions, frames[slot], columns[slot], references[slot], unused.positions[point])
         near &= ~(error > params.max_prediction_error)  # no velocity to go by: the candidate passes
@@ -601,10 +602,10 @@ class _Switcher:
         up to ``hidden`` frames later (the marker hidden meanwhile): (its first frame, its locations)."""
         start, best = frame, []
         for g in range(frame, min(frame + hidden + 1, self.traces.n_frames)):
-            predicted = self.carried(g, col, since=frame)
-            for p in self.locations(g):
-                if (self.available[p] and np.linalg.norm(self.unused.positions[p] - predicted) <= radius
-                        and self.fits(g, col, self.unused.positions[p])):
+            locations = self.locations(g)
+            near = self.available[locations] & (norms(self.unused.positions[locations] - self.carried(g, col, since=frame)) <= radius)
+            for p in np.asarray(locations)[near].tolist():
+                if self.fits(g, col, self.unused.positions[p]):
                     chain = self.continuation(g, col, p, reach, since=frame, across_hidden=across_hidden)
                     if len(chain) > len(best):
                         start, best = g, chain
@@ -694,7 +695,7 @@ def _exchange_at_pass(switcher: _Switcher, col: int, start: int, end: int) -> bo
     passes = []  # (distance, frame, other trace): each trace's velocity carries it to the other's sample
     for frame in range(max(start, 2), end):
         others = np.nonzero(present[frame] & switcher.on_rope)[0]
-        distance = np.linalg.norm(positions[frame, others] - positions[frame, col], axis=-1)
+        distance = norms(positions[frame, others] - positions[frame, col])
         for other, d in zip(others.tolist(), distance.tolist()):
             if (other != col and d <= params.min_pass_distance
                     and np.linalg.norm(positions[frame, other] - switcher.predicted(frame, col)) <= params.min_jump
@@ -798,8 +799,8 @@ def switch_at_passes(
         if end >= n_frames or end < 2:
             return False
         points = locations.frame(end)
-        there = points[(np.linalg.norm(points - switcher.predicted(end, col), axis=-1) <= params.max_prediction_error)
-                       & (np.linalg.norm(points - positions[end - 1, col], axis=-1) <= params.max_distance)]
+        there = points[(norms(points - switcher.predicted(end, col)) <= params.max_prediction_error)
+                       & (norms(points - positions[end - 1, col]) <= params.max_distance)]
         return len(there) > 0 and not any(switcher.fits(end, col, point) for point in there)
 
     # runs of three or more samples that stop before the session does, at frame `end`
@@ -875,8 +876,8 @@ def switch_at_jumps(
     inside = present[:-3] & present[1:-2] & present[2:-1] & present[3:] & switcher.on_rope[None, :]
     jump_frame, jump_column = np.nonzero(inside)
     jump_frame = jump_frame + 2
-    miss = np.linalg.norm(positions[jump_frame, jump_column] - 2.0 * positions[jump_frame - 1, jump_column]
-                          + positions[jump_frame - 2, jump_column], axis=-1)
+    miss = norms(positions[jump_frame, jump_column] - 2.0 * positions[jump_frame - 1, jump_column]
+                          + positions[jump_frame - 2, jump_column])
     jumps = [(frame, col, True) for frame, col in zip(jump_frame[miss > params.min_jump].tolist(),
                                                        jump_column[miss > params.min_jump].tolist())]
     # a trace found again after a small gap near where its last two samples carry it: a run to hold against
@@ -953,8 +954,8 @@ def hand_over_bridging_runs(
         forward = 2.0 * positions[start - 1, col] - positions[start - 2, col]
         backward = 2.0 * positions[stop, col] - positions[stop + 1, col]
         others = columns[present[start:stop, columns].all(axis=0) & (columns != col)]
-        carried = ((np.linalg.norm(positions[start, others] - forward, axis=-1) <= params.max_prediction_error)
-                   & (np.linalg.norm(positions[stop - 1, others] - backward, axis=-1) <= params.max_prediction_error))
+        carried = ((norms(positions[start, others] - forward) <= params.max_prediction_error)
+                   & (norms(positions[stop - 1, others] - backward) <= params.max_prediction_error))
         for other in others[carried].tolist():
             if not (enters_by_jump(other, start, 1) and enters_by_jump(other, stop - 1, -1)):
                 continue
@@ -980,8 +981,8 @@ def _runs_between_jumps(positions: np.ndarray, present: np.ndarray, min_jump: fl
     # a sample starts a run unless it lies within min_jump of where the run carries it: from the previous
     # sample alone where that one starts the run, else from the two before (NaN: a gap before)
     after_start, after_two = present.copy(), present.copy()
-    after_start[1:] &= ~(np.linalg.norm(positions[1:] - positions[:-1], axis=-1) <= min_jump)
-    after_two[2:] &= ~(np.linalg.norm(positions[2:] - 2.0 * positions[1:-1] + positions[:-2], axis=-1) <= min_jump)
+    after_start[1:] &= ~(norms(positions[1:] - positions[:-1]) <= min_jump)
+    after_two[2:] &= ~(norms(positions[2:] - 2.0 * positions[1:-1] + positions[:-2]) <= min_jump)
     starts = after_two
     while True:  # each pass settles one more sample of every chain of consecutive run starts
         settled = after_two.copy()

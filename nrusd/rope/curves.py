@@ -19,6 +19,7 @@ import numpy as np
 from nrusd.capture.model import LabeledTraces
 from nrusd.errors import CaptureContentError, ParameterError, require
 from nrusd.rope.structure import RopeStructure
+from nrusd.vectors import norms
 
 
 def sample_catmull_rom(vertices: np.ndarray, samples_per_segment: int) -> np.ndarray:
@@ -107,7 +108,7 @@ def _curve_slices(counts: np.ndarray) -> list[slice]:
 def _tangents(curve: np.ndarray) -> np.ndarray:
     """(F, K, 3) unit tangents by central differences (one-sided at the ends)."""
     tangent = np.gradient(curve, axis=1)
-    return tangent / np.maximum(np.linalg.norm(tangent, axis=-1, keepdims=True), 1e-12)
+    return tangent / np.maximum(norms(tangent)[..., None], 1e-12)
 
 
 def ribbon_normals(points: np.ndarray, curve_vertex_counts: np.ndarray, min_curvature: float = 0.5) -> np.ndarray:
@@ -136,10 +137,10 @@ def ribbon_normals(points: np.ndarray, curve_vertex_counts: np.ndarray, min_curv
     for piece in _curve_slices(np.asarray(curve_vertex_counts)):
         curve = points[:, piece]
         tangent = _tangents(curve)
-        step = np.maximum(np.linalg.norm(np.gradient(curve, axis=1), axis=-1), 1e-12)
+        step = np.maximum(norms(np.gradient(curve, axis=1)), 1e-12)
         bend = np.gradient(tangent, axis=1) / step[..., None]  # curvature vector, 1/m
         bend -= tangent * np.einsum("fki,fki->fk", bend, tangent)[..., None]
-        curvature = np.linalg.norm(bend, axis=-1)
+        curvature = norms(bend)
         previous = None
         for f in range(curve.shape[0]):
             normal = _frame_normals(tangent[f], bend[f], curvature[f] >= min_curvature, previous)
@@ -164,8 +165,8 @@ def _transport_along(tangent: np.ndarray, normal: np.ndarray, origin: int) -> np
 def _frame_normals(tangent: np.ndarray, bend: np.ndarray, curved: np.ndarray, previous: np.ndarray | None) -> np.ndarray:
     """(K, 3) normals of one curve at one frame (see :func:`ribbon_normals`)."""
     if curved.any():
-        principal = bend / np.maximum(np.linalg.norm(bend, axis=-1, keepdims=True), 1e-12)
-        origin = int(np.argmax(np.linalg.norm(bend, axis=-1)))
+        principal = bend / np.maximum(norms(bend)[..., None], 1e-12)
+        origin = int(np.argmax(norms(bend)))
         transported = _transport_along(tangent, principal[origin], origin)
         normal = np.where(curved[:, None], principal, transported)
         # principal normals flip sign at inflections; a ribbon's normal does not
@@ -217,11 +218,11 @@ def ribbon_strip(
     for piece in _curve_slices(np.asarray(curve_vertex_counts)):
         curve = points[:, piece]
         across = np.cross(_tangents(curve), normals[:, piece])
-        across /= np.maximum(np.linalg.norm(across, axis=-1, keepdims=True), 1e-12)
+        across /= np.maximum(norms(across)[..., None], 1e-12)
         index = np.arange(piece.start, piece.stop)
         vertices[:, 2 * index] = curve - 0.5 * width * across
         vertices[:, 2 * index + 1] = curve + 0.5 * width * across
-        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(curve[0], axis=0), axis=-1))])
+        arc = np.concatenate([[0.0], np.cumsum(norms(np.diff(curve[0], axis=0)))])
         v = arc / max(arc[-1], 1e-12)
         uvs[2 * index] = np.column_stack([np.zeros_like(v), v])
         uvs[2 * index + 1] = np.column_stack([np.ones_like(v), v])

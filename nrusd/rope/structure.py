@@ -7,6 +7,7 @@ from functools import cached_property
 import numpy as np
 
 from nrusd.errors import ParameterError, require
+from nrusd.vectors import norms
 
 
 @dataclass(frozen=True)
@@ -124,7 +125,7 @@ def structure_from_per_trace(per_trace: dict[str, np.ndarray], positions: np.nda
             rest = np.asarray(stored, dtype=np.float64)[rope[:-1]]
         else:
             require(positions is not None, ParameterError, "rest lengths are not stored; positions are needed to estimate them")
-            segment = np.linalg.norm(positions[:, rope[1:]] - positions[:, rope[:-1]], axis=-1)
+            segment = norms(positions[:, rope[1:]] - positions[:, rope[:-1]])
             seen = np.isfinite(segment).any(axis=0)
             require(bool(seen.all()), ParameterError,
                     f"rope {index}: a segment never has both markers present, so its rest length is unknown")

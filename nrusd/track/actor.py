@@ -35,6 +35,7 @@ from nrusd.track.tracker import (
     start_tracking,
     track_from_prefix,
 )
+from nrusd.vectors import norms
 
 
 @dataclass(frozen=True)
@@ -245,7 +246,7 @@ def hand_rigid_runs_to_actor(
         if len(frames) < min_run:
             continue
         # (F, R): every present link's length from the rope sample within tolerance
-        span = np.linalg.norm(rope_positions[frames, :, None] - actor_positions[frames][:, None, neighbours], axis=-1)
+        span = norms(rope_positions[frames, :, None] - actor_positions[frames][:, None, neighbours])
         holds = np.zeros((rope.n_frames, rope.n_markers), dtype=bool)
         holds[frames] = np.where(seen[frames, None, :], np.abs(span - lengths) <= tolerance * lengths, True).all(axis=2)
         for r in range(rope.n_markers):

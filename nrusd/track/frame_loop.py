@@ -71,21 +71,35 @@ def _squared_distance(a, b):
 def _nearest_claims(locations, predicted, radius, candidates, taken):
     """Fig. 3.3 neighbourhoods: each of ``candidates`` claims its nearest free location within its radius.
 
+    Only the locations whose x lies within a trace's radius can be within
+    it, so each trace searches the slab of x-sorted locations around its
+    prediction (ties go to the lower location index, as in a full scan).
     Returns (trace indices, location indices, distances) of the claims, in ``candidates`` order.
     """
     n = len(candidates)
     traces = np.empty(n, dtype=np.int64)
     points = np.empty(n, dtype=np.int64)
     distances = np.empty(n)
+    by_x = np.argsort(locations[:, 0], kind="mergesort")
+    sorted_locations = locations[by_x]
+    sorted_x = sorted_locations[:, 0].copy()
     n_claims = 0
     for c in range(n):
         t = candidates[c]
+        x, y, z = predicted[t, 0], predicted[t, 1], predicted[t, 2]
+        # widened by a hair: a rounded distance may come out below its x-difference
+        reach = radius[t] * (1.0 + 1e-9) + 1e-12
         best, nearest = np.inf, -1
-        for p in range(len(locations)):
+        for k in range(np.searchsorted(sorted_x, x - reach), len(sorted_x)):
+            dx = sorted_x[k] - x
+            if dx > reach:
+                break
+            p = by_x[k]
             if taken[p]:
                 continue
-            squared = _squared_distance(predicted[t], locations[p])
-            if squared < best:
+            dy, dz = sorted_locations[k, 1] - y, sorted_locations[k, 2] - z
+            squared = dx * dx + dy * dy + dz * dz
+            if squared < best or (squared == best and p < nearest):
                 best, nearest = squared, p
         if nearest < 0:
             continue

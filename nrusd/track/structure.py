@@ -24,6 +24,7 @@ from scipy.spatial.distance import pdist, squareform
 from nrusd.capture.model import LabeledTraces
 from nrusd.errors import CaptureContentError, ParameterError, require
 from nrusd.rope.structure import RopeStructure
+from nrusd.vectors import norms
 
 UP_AXIS = 1  # Y up (DESIGN.md): the anchored end of a hanging rope is its highest marker
 
@@ -52,7 +53,7 @@ def rest_lengths_in_motion(structure: RopeStructure, positions: np.ndarray, quan
     pairs, rest = structure.segments()
     if not len(pairs):
         return structure
-    chords = np.linalg.norm(positions[:, pairs[:, 0]] - positions[:, pairs[:, 1]], axis=-1)  # (F, S), NaN in gaps
+    chords = norms(positions[:, pairs[:, 0]] - positions[:, pairs[:, 1]])  # (F, S), NaN in gaps
     seen = np.isfinite(chords).any(axis=0)
     in_motion = np.full(len(rest), -np.inf)
     if seen.any():
