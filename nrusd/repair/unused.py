@@ -261,7 +261,7 @@ def _on_shells(positions: np.ndarray, measured: np.ndarray, frames: np.ndarray, 
     other = np.concatenate([pairs[:, 1], pairs[:, 0]])
     length = np.concatenate([rest, rest])
     offset = points[:, None] - positions[frames[:, None], other]  # (N, 2S, 3), NaN where other is missing
-    distance = np.sqrt(np.einsum("nsi,nsi->ns", offset, offset))
+    distance = norms(offset)
     known = measured[frames[:, None], other]
     fit = known & ((1.0 - alpha) * length < distance) & (distance <= (1.0 + alpha) * length)
     ends = np.zeros((len(own), positions.shape[1]))  # (2S, M): which trace each seen segment belongs to
@@ -602,9 +602,10 @@ class _Switcher:
         up to ``hidden`` frames later (the marker hidden meanwhile): (its first frame, its locations)."""
         start, best = frame, []
         for g in range(frame, min(frame + hidden + 1, self.traces.n_frames)):
-            locations = self.locations(g)
-            near = self.available[locations] & (norms(self.unused.positions[locations] - self.carried(g, col, since=frame)) <= radius)
-            for p in np.asarray(locations)[near].tolist():
+            locations = np.asarray(self.locations(g), dtype=np.int64)
+            predicted = self.carried(g, col, since=frame)
+            near = self.available[locations] & (norms(self.unused.positions[locations] - predicted) <= radius)
+            for p in locations[near].tolist():
                 if self.fits(g, col, self.unused.positions[p]):
                     chain = self.continuation(g, col, p, reach, since=frame, across_hidden=across_hidden)
                     if len(chain) > len(best):
@@ -877,7 +878,7 @@ def switch_at_jumps(
     jump_frame, jump_column = np.nonzero(inside)
     jump_frame = jump_frame + 2
     miss = norms(positions[jump_frame, jump_column] - 2.0 * positions[jump_frame - 1, jump_column]
-                          + positions[jump_frame - 2, jump_column])
+                 + positions[jump_frame - 2, jump_column])
     jumps = [(frame, col, True) for frame, col in zip(jump_frame[miss > params.min_jump].tolist(),
                                                        jump_column[miss > params.min_jump].tolist())]
     # a trace found again after a small gap near where its last two samples carry it: a run to hold against
