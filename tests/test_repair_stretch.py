@@ -95,6 +95,23 @@ def test_within_reach_answers_fits_for_every_trace_at_once():
     assert within.any() and not within.all()
 
 
+def test_strain_is_the_mean_length_error_of_the_segments_a_point_would_make_with_its_present_neighbours():
+    # a rope 0-1-2 with rest lengths 0.2 and 0.3, and a marker on no rope
+    structure = RopeStructure((np.arange(3),), (np.array([0.2, 0.3]),))
+    reach = RopeReach(structure, 4, alpha=0.12)
+    positions = np.zeros((3, 4, 3))
+    positions[:, :3, 1] = [2.0, 1.8, 1.5]
+    positions[1, 2] = np.nan  # frame 1: marker 1's lower neighbour missing
+    positions[2, [0, 2]] = np.nan  # frame 2: both missing
+    point = np.array([[0.0, 1.75, 0.0]] * 3)  # 0.25 m below marker 0, 0.25 m above marker 2
+    strain = reach.strain(positions, np.arange(3), 1, point)
+    np.testing.assert_allclose(strain[:2], [(0.25 / 0.2 - 1 + 1 - 0.25 / 0.3) / 2, 0.25 / 0.2 - 1])
+    assert np.isnan(strain[2])
+    # an end has one neighbour; a trace on no rope none
+    np.testing.assert_allclose(reach.strain(positions, np.array([0]), 2, np.array([[0.0, 1.4, 0.0]])), [0.1 / 0.3])
+    assert np.isnan(reach.strain(positions, np.arange(3), 3, point)).all()
+
+
 @pytest.mark.parametrize("alpha", [0.0, 1.0, float("nan"), -0.1])
 def test_bad_alpha_is_a_parameter_error(alpha):
     with pytest.raises(ParameterError, match="alpha"):

@@ -90,7 +90,7 @@ def test_unused_frames_must_match_the_traces(ropes):
 
 @pytest.mark.parametrize("changes", [{"alpha": 2.0}, {"max_distance": 0.0}, {"max_prediction_error": 0.0},
                                      {"max_rounds": 0}, {"max_fill_error": -0.01}, {"max_fill_error": np.nan},
-                                     {"min_fill_run": 0}, {"min_pass_distance": -1.0}, {"pass_gain": 0.5},
+                                     {"min_fill_run": 0}, {"min_pass_distance": -1.0}, {"pass_gain": 0.5}, {"taut_gain": 0.9},
                                      {"min_jump": 0.0}, {"whip_radius": np.inf}, {"min_structure_run": -1}])
 def test_bad_unused_parameters_name_the_parameter(changes):
     with pytest.raises(ParameterError, match=next(iter(changes))):
@@ -286,24 +286,33 @@ def test_a_gap_end_leaves_a_location_where_another_ropes_lost_end_would_be():
     assert (found.provenance[20:, 1] == Provenance.RECOVERED_UNUSED).all() and left.n_points == 0
 
 
-def _passing_marker_scene(marker_seen_after_the_run: bool):
-    """A rope end that took a passing marker at frame 40 and lost it at 55, where it would stretch the rope.
+def _hanging_rope(n_frames: int = 100):
+    """Three markers hanging 0.2 m apart, the end drifting 1 mm per frame along x.
 
-    Three markers hang 0.2 m apart; the end drifts 1 mm per frame along x.
-    The passing marker starts where the end is at frame 40 and moves 1 cm
-    per frame the other way, beyond eq. 3.4's limit from frame 55. Returns
-    (traces, unused, structure, the end's true path (F, 3)).
+    Returns (meta, frame numbers (F,), the end's true path (F, 3), positions (F, 3, 3), structure).
     """
-    n_frames, t = 100, np.arange(100)
+    t = np.arange(n_frames)
     meta = CaptureMeta(rate=100.0, source_format="synthetic")
     true_end = np.column_stack([0.001 * t, np.full(n_frames, 1.6), np.zeros(n_frames)])
-    passing = true_end[40] + np.column_stack([-0.01 * (t - 40), np.zeros(n_frames), np.zeros(n_frames)])
     positions = np.zeros((n_frames, 3, 3))
     positions[:, 0, 1], positions[:, 1, 1] = 2.0, 1.8
     positions[:, 2] = true_end
+    structure = RopeStructure((np.arange(3),), (np.array([0.2, 0.2]),))
+    return meta, t, true_end, positions, structure
+
+
+def _passing_marker_scene(marker_seen_after_the_run: bool):
+    """A rope end that took a passing marker at frame 40 and lost it at 55, where it would stretch the rope.
+
+    On :func:`_hanging_rope`, the passing marker starts where the end is at frame 40 and moves 1 cm
+    per frame the other way, beyond eq. 3.4's limit from frame 55. Returns
+    (traces, unused, structure, the end's true path (F, 3)).
+    """
+    meta, t, true_end, positions, structure = _hanging_rope()
+    n_frames = len(t)
+    passing = true_end[40] + np.column_stack([-0.01 * (t - 40), np.zeros(n_frames), np.zeros(n_frames)])
     positions[40:55, 2] = passing[40:55]
     positions[55:, 2] = np.nan
-    structure = RopeStructure((np.arange(3),), (np.array([0.2, 0.2]),))
     points = {f: [true_end[f]] + ([passing[f]] if f >= 55 and marker_seen_after_the_run else []) for f in range(40, n_frames)}
     return LabeledTraces.from_positions(positions, meta), cloud(n_frames, points, meta), structure, true_end
 
@@ -329,6 +338,22 @@ def test_no_switch_where_the_run_just_ends_or_the_other_way_is_no_longer():
     # the way through the unused data (60 frames) must last pass_gain times as long as the run it replaces (15)
     traces, unused, structure, _ = _passing_marker_scene(marker_seen_after_the_run=True)
     _, _, _, given_up = switch_at_passes(traces, unused, structure, UnusedParams(pass_gain=4.5))
+    assert not given_up.any()
+
+
+def test_a_run_that_ends_hidden_is_switched_at_the_pass_only_to_a_way_that_keeps_the_rope_taut():
+    # the passing marker rises towards the middle marker, 1 cm per frame: the end's segment sags to 7 cm of its
+    # 20 before the marker is hidden at frame 55, while the end's own way keeps it within 4 % of its rest length
+    traces, unused, structure, true_end = _passing_marker_scene(marker_seen_after_the_run=False)
+    positions = traces.positions.copy()
+    positions[40:55, 2] = true_end[40] + 0.01 * np.arange(15)[:, None] * np.array([0.0, 1.0, 0.0])
+    traces = LabeledTraces.from_positions(positions, traces.meta)
+    switched, left, _, given_up = switch_at_passes(traces, unused, structure)
+    np.testing.assert_array_equal(switched.positions[40:, 2], true_end[40:])
+    assert given_up[40:55, 2].all() and given_up.sum() == 15
+    np.testing.assert_array_equal(left.positions, positions[40:55, 2])
+    # asked for a way 100 times tauter than the run (its own strain is 2-4 %, the run's up to 64 %): the run stays
+    _, _, _, given_up = switch_at_passes(traces, unused, structure, UnusedParams(taut_gain=100.0))
     assert not given_up.any()
 
 
@@ -394,16 +419,11 @@ def _jumping_end_scene(other_seen_before: int):
     other marker's from ``other_seen_before`` frames before the jump.
     Returns (traces, unused, structure, the end's true path (F, 3)).
     """
-    n_frames, t = 100, np.arange(100)
-    meta = CaptureMeta(rate=100.0, source_format="synthetic")
-    true_end = np.column_stack([0.001 * t, np.full(n_frames, 1.6), np.zeros(n_frames)])
+    meta, t, true_end, positions, structure = _hanging_rope()
+    n_frames = len(t)
     other = np.column_stack([0.15 - 0.0005 * t, np.full(n_frames, 1.8), np.zeros(n_frames)])  # 0.15 m from the middle
-    positions = np.zeros((n_frames, 3, 3))
-    positions[:, 0, 1], positions[:, 1, 1] = 2.0, 1.8
-    positions[:, 2] = true_end
     positions[41:81, 2] = other[41:81]
     positions[81:, 2] = np.nan
-    structure = RopeStructure((np.arange(3),), (np.array([0.2, 0.2]),))
     points = {f: ([true_end[f]] if f >= 41 else []) + ([other[f]] if 41 - other_seen_before <= f < 41 else [])
               for f in range(n_frames)}
     return LabeledTraces.from_positions(positions, meta), cloud(n_frames, points, meta), structure, true_end
@@ -450,6 +470,47 @@ def test_a_jump_gives_up_only_the_run_up_to_the_next_jump():
     np.testing.assert_array_equal(switched.positions[:, 2], true_end)
     assert given_up[41:81, 2].all() and given_up.sum() == 40
     np.testing.assert_array_equal(left.positions, traces.positions[41:81, 2])
+
+
+def _stray_run_scene(end_unused_from: int = 31):
+    """A rope end whose trace followed a stray marker from a pass at frame 30 to frame 60, then jumped back to the end.
+
+    On :func:`_hanging_rope`, the stray starts where the end is at frame 30
+    and drifts 2 mm per frame the other way (9 cm off by frame 60, more than
+    ``min_jump``), then is hidden. The end's own locations are unused from
+    ``end_unused_from`` to frame 60. Returns (traces, unused, structure, the
+    end's true path (F, 3)).
+    """
+    meta, t, true_end, positions, structure = _hanging_rope()
+    n_frames = len(t)
+    stray = true_end[30] + np.column_stack([-0.002 * (t - 30), np.zeros(n_frames), np.zeros(n_frames)])
+    positions[31:61, 2] = stray[31:61]
+    points = {f: [true_end[f]] for f in range(end_unused_from, 61)}
+    return LabeledTraces.from_positions(positions, meta), cloud(n_frames, points, meta), structure, true_end
+
+
+def test_a_jump_back_to_the_marker_whose_way_rejoins_the_trace_gives_up_the_stray_run_before_it():
+    traces, unused, structure, true_end = _stray_run_scene()
+    switched, left, _, given_up = switch_at_jumps(traces, unused, structure)
+    np.testing.assert_array_equal(switched.positions[:, 2], true_end)
+    assert (switched.provenance[31:61, 2] == Provenance.RECOVERED_UNUSED).all()
+    assert given_up[31:61, 2].all() and given_up.sum() == 30  # the stray's run is unused data again
+    np.testing.assert_array_equal(left.positions, traces.positions[31:61, 2])
+    np.testing.assert_array_equal(switched.positions[:, :2], traces.positions[:, :2])
+
+
+def test_a_jump_is_left_where_the_way_back_does_not_rejoin_the_trace():
+    # the end's locations unused only from frame 45: the way back ends there, off the stray's run, and proves nothing
+    traces, unused, structure, _ = _stray_run_scene(end_unused_from=45)
+    switched, left, _, given_up = switch_at_jumps(traces, unused, structure)
+    assert not given_up.any() and left.n_points == unused.n_points == 16
+    np.testing.assert_array_equal(switched.positions, traces.positions)
+    # nor where the trace has no sample where the way would rejoin it
+    traces, unused, structure, _ = _stray_run_scene()
+    positions = traces.positions.copy()
+    positions[30, 2] = np.nan
+    _, _, _, given_up = switch_at_jumps(LabeledTraces.from_positions(positions, traces.meta), unused, structure)
+    assert not given_up.any()
 
 
 def test_a_continuation_goes_on_through_a_whip_where_only_one_location_is_near():

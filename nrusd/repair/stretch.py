@@ -75,6 +75,15 @@ def are_segments_stretched(positions: np.ndarray, pairs: np.ndarray, rest: np.nd
     return segment_lengths(positions, pairs) / rest > 1.0 + alpha
 
 
+def _mean_strain(lengths: np.ndarray, rests: np.ndarray) -> np.ndarray:
+    """(...,): mean ``|length / rest - 1|`` over the last axis of ``lengths (..., 2)``, skipping NaN; NaN for none."""
+    errors = np.abs(lengths / rests - 1.0)
+    seen = ~np.isnan(errors)
+    total = np.where(seen, errors, 0.0)
+    with np.errstate(invalid="ignore"):  # numpy's reduction over an axis of two is slow: added by hand
+        return (total[..., 0] + total[..., 1]) / (seen[..., 0].astype(np.float64) + seen[..., 1])
+
+
 class RopeReach:
     """Eq. 3.4 along a rope: a marker lies within the sum of its segments' limits of every other marker.
 
@@ -94,6 +103,37 @@ class RopeReach:
             self.index_of[rope] = np.arange(len(rope))
         # (K_r + 1,) metres: the farthest marker k may be from marker 0 along rope r
         self.reach = [np.concatenate([[0.0], np.cumsum((1.0 + alpha) * rest)]) for rest in structure.rest_lengths]
+        self.rest_lengths = structure.rest_lengths
+
+    def strain(self, positions: np.ndarray, frames: np.ndarray, column: int, points: np.ndarray) -> np.ndarray:
+        """(N,): mean ``|length / rest - 1|`` of the segments that ``points (N, 3)``, as ``column``'s samples in
+        ``frames (N,)``, would make with its rope neighbours present in ``positions (F, M, 3)``; NaN with neither
+        present (or ``column`` on no rope)."""
+        rope_index = self.rope_of[column]
+        if rope_index < 0:
+            return np.full(len(frames), np.nan)
+        rope, rest, k = self.ropes[rope_index], self.rest_lengths[rope_index], self.index_of[column]
+        sides = np.full((len(frames), 2), np.nan)  # segment lengths to the neighbour before and after
+        if k > 0:
+            sides[:, 0] = norms(points - positions[frames, rope[k - 1]])
+        if k + 1 < len(rope):
+            sides[:, 1] = norms(points - positions[frames, rope[k + 1]])
+        rests = np.array([rest[k - 1] if k > 0 else np.nan, rest[k] if k + 1 < len(rope) else np.nan])
+        return _mean_strain(sides, rests)
+
+    def strains(self, positions: np.ndarray) -> np.ndarray:
+        """(F, M): :meth:`strain` of every sample of ``positions (F, M, 3)`` where it is."""
+        out = np.full(positions.shape[:2], np.nan)
+        if not self.ropes:
+            return out
+        columns = np.concatenate(self.ropes)  # every rope in a row: a segment across two ropes has NaN rest
+        rests = np.concatenate([np.r_[rest, np.nan] for rest in self.rest_lengths])[:-1]
+        along = np.take(positions, columns, axis=1)
+        lengths = norms(along[:, 1:] - along[:, :-1])  # (F, N - 1)
+        nothing = np.full((len(positions), 1), np.nan)
+        sides = np.stack([np.hstack([nothing, lengths]), np.hstack([lengths, nothing])], axis=-1)  # (F, N, 2)
+        out[:, columns] = _mean_strain(sides, np.stack([np.r_[np.nan, rests], np.r_[rests, np.nan]], axis=-1))
+        return out
 
     def fits(self, positions: np.ndarray, frame: int, column: int, point: np.ndarray) -> bool:
         """Whether ``point (3,)`` as ``column``'s sample in ``frame`` is within reach of the nearest present

@@ -82,6 +82,7 @@ class UnusedParams:
     max_fill_error: float = field(default=0.02, metadata={"help": "metres: inside a gap, farthest an unused location may be from the previous round's fill to be found again there; 0 turns it off"})  # the midpoint fill's mean error on long rope gaps is about 2 cm (tools/bench_gapfill.py)
     min_pass_distance: float = field(default=0.03, metadata={"help": "metres: an unused location this close to a rope trace's sample is a pass (minDist of 3.4.2) where the trace may switch to it"})  # 3.4.2 minDist
     pass_gain: float = field(default=2.0, metadata={"help": "a trace switches at a pass to a continuation through the unused data this many times as long as its own run"})  # a wrong run ends soon; the true marker goes on
+    taut_gain: float = field(default=2.0, metadata={"help": "a run that ends with its marker hidden switches at a pass only to a continuation that keeps its rope segments this many times nearer their rest lengths"})  # a hanging rope is taut: the wrong marker's segment sags or strains (dangling-ropes seed 9: 0.52 vs 0.12 mean strain)
     min_jump: float = field(default=0.04, metadata={"help": "metres: a rope trace's sample this far from its constant-velocity prediction is a jump to another marker's run"})  # TrackParams.search_radius: the tracker matches within it of the prediction
     whip_radius: float = field(default=0.08, metadata={"help": "metres: a continuation through the unused data goes on to the only location this near its prediction where none is within max_prediction_error"})  # a whipped ribbon's end accelerates up to 60 mm/frame^2 (ribbon rig)
     min_fill_run: int = field(default=5, metadata={"help": "frames: fewest consecutive gap frames such locations must cover, linked frame to frame within max_distance"})  # 3.4.3: gaps under 5 frames are small
@@ -101,6 +102,8 @@ class UnusedParams:
                 f"min_pass_distance must be a distance in metres >= 0, got {self.min_pass_distance!r}")
         require(np.isfinite(self.pass_gain) and self.pass_gain >= 1, ParameterError,
                 f"pass_gain must be >= 1, got {self.pass_gain!r}")
+        require(np.isfinite(self.taut_gain) and self.taut_gain >= 1, ParameterError,
+                f"taut_gain must be >= 1, got {self.taut_gain!r}")
         require(np.isfinite(self.min_jump) and self.min_jump > 0, ParameterError,
                 f"min_jump must be a positive distance in metres, got {self.min_jump!r}")
         require(np.isfinite(self.whip_radius) and self.whip_radius >= 0, ParameterError,
@@ -595,6 +598,24 @@ class _Switcher:
                 best, best_error = p, error
         return best
 
+    def way_back(self, frame: int, col: int) -> tuple[list[int], bool]:
+        """Unused locations that carry ``col``'s samples at ``frame`` and ``frame + 1`` back in time from ``frame - 1``
+        (eq. 3.1, s = 2, run backwards; each location as :meth:`_on_way` takes it), latest first; and whether,
+        where the way ends, it carries on to ``col``'s own sample there within ``max_prediction_error``."""
+        locations = self.unused.positions
+        point = self.positions[frame, col]
+        velocity = point - self.positions[frame + 1, col]  # per frame, backwards
+        chain, g = [], frame - 1
+        while g >= 0:
+            best = self._on_way(g, col, point + velocity, point, self.params.max_distance)
+            if best < 0:
+                break
+            chain.append(best)
+            velocity, point = locations[best] - point, locations[best]
+            g -= 1
+        miss = np.linalg.norm(self.positions[g, col] - point - velocity) if g >= 0 else np.nan
+        return chain, bool(miss <= self.params.max_prediction_error)  # False for NaN: no sample to rejoin
+
     def longest_continuation(self, frame: int, col: int, radius: float, reach: float | None = None,
                              hidden: int = 0, across_hidden: int = 0) -> tuple[int, list[int]]:
         """The longest :meth:`continuation` (``across_hidden`` passed on) of ``col``'s samples before ``frame``
@@ -660,17 +681,32 @@ def _switcher(traces: LabeledTraces, unused: UnlabeledFrames | None, held_back: 
     return _Switcher(traces, unused, held_back, structure, params)
 
 
-def _switch_to_unused_at_pass(switcher: _Switcher, tree: cKDTree, separation: float, col: int, start: int,
-                              end: int, stop: int | None = None) -> bool:
-    """:func:`switch_at_passes` through an unused location the run of ``col`` from ``start`` to ``end`` passed.
+def _keeps_rope_tauter(switcher: _Switcher, col: int, frame: int, end: int, chain: list[int]) -> bool:
+    """Whether the way ``chain`` from ``frame`` keeps ``col``'s rope segments ``taut_gain`` times nearer their rest
+    lengths than its run does up to ``end`` (mean :meth:`RopeReach.strain` over the frames each is seen)."""
+    rows = np.arange(frame, end)
+    way = np.asarray(chain[: end - frame])
+    seen = way >= 0  # -1: hidden
+    reach, positions = switcher.reach, switcher.positions
+    run = reach.strain(positions, rows, col, positions[rows, col])
+    other = reach.strain(positions, rows[seen], col, switcher.unused.positions[way[seen]])
+    run, other = run[~np.isnan(run)], other[~np.isnan(other)]
+    return len(run) > 0 and len(other) > 0 and switcher.params.taut_gain * other.mean() < run.mean()
+
+
+def _switch_to_unused_at_pass(switcher: _Switcher, tree: cKDTree, separation: float, col: int, frames: np.ndarray,
+                              end: int, stop: int | None = None, tauter: bool = False) -> bool:
+    """:func:`switch_at_passes` through an unused location that the run of ``col`` up to ``end`` passed in ``frames``.
 
     With ``stop``, the run is out of its rope's reach at ``end`` and goes on to
     ``stop``: a continuation that carries on ``min_fill_run`` frames past
     ``end`` (fitting the rope there, where the run did not) replaces it up to ``stop``.
+    With ``tauter``, the continuation must also :func:`_keeps_rope_tauter`.
     """
     params, positions = switcher.params, switcher.positions
-    frames = np.arange(max(start, 2), end)
-    frames = frames[switcher.present[frames, col]]
+    frames = frames[(frames >= 2) & switcher.present[frames, col]]
+    if not len(frames):
+        return False
     passes = tree.query_ball_point(np.column_stack([positions[frames, col], frames * separation]),
                                    params.min_pass_distance)
     for frame, near in zip(frames.tolist(), passes):
@@ -682,6 +718,7 @@ def _switch_to_unused_at_pass(switcher: _Switcher, tree: cKDTree, separation: fl
                 continue
             chain = switcher.continuation(frame, col, first, across_hidden=CONTINUATION_HIDDEN)
             outlasts = len(chain) >= end - frame + params.min_fill_run
+            outlasts = outlasts and (not tauter or _keeps_rope_tauter(switcher, col, frame, end, chain))
             if outlasts and (stop is not None or len(chain) >= params.pass_gain * (end - frame)):
                 switcher.switch(col, np.arange(frame, end if stop is None else stop),
                                 np.arange(frame, frame + len(chain)), chain)
@@ -764,6 +801,19 @@ def switch_at_passes(
       stretches and 3.4.2's stretch test sees no swap (dangling-ropes seeds
       20 and 55: 98.51 and 99.69 -> 100 %).
 
+    A run that ends where its marker is hidden (no location at ``end``
+    within the gates of :meth:`_Switcher.continuation`) proves nothing by
+    its end, but its rope may: at a pass from which the run strains its
+    rope by more than ``alpha`` on average (:meth:`RopeReach.strain`, as
+    the call finds the samples), a continuation as above replaces it only
+    if it also keeps the trace's segments ``taut_gain`` times nearer their
+    rest lengths than the run did from there. A hanging rope is taut, and
+    another rope's marker seldom keeps a segment's length as the trace's
+    own does (dangling-ropes seed 9: a rope end on the next rope's end for
+    31 frames, mean strain 0.52 against its own marker's 0.12; 99.78 ->
+    99.92 %; without the strain test, at least six other seeds lost up to
+    0.34 points).
+
     A run that goes on, but leaves its rope's reach where the markers
     between are missing (:meth:`RopeReach.out_of_reach`), is refuted there
     too: at a pass before that frame, a continuation through the unused data
@@ -790,35 +840,41 @@ def switch_at_passes(
     if switcher is None:
         return Switched(traces, unused, held_back, np.zeros(traces.provenance.shape, dtype=bool))
     positions, present = switcher.positions, switcher.present
-    n_frames = traces.n_frames
     separation = 10.0 * params.max_distance + 1e3
     locations = switcher.unused
     tree = cKDTree(np.column_stack([locations.positions, locations.frame_of_point() * separation]))
 
-    def refuted(end: int, col: int) -> bool:
-        """The marker of ``col``'s run that stops at ``end`` is still there, and would stretch the rope."""
-        if end >= n_frames or end < 2:
-            return False
+    def going_on(end: int, col: int) -> np.ndarray:
+        """(N, 3): the locations at ``end`` where the run of ``col`` that stops there would go on."""
         points = locations.frame(end)
-        there = points[(norms(points - switcher.predicted(end, col)) <= params.max_prediction_error)
-                       & (norms(points - positions[end - 1, col]) <= params.max_distance)]
-        return len(there) > 0 and not any(switcher.fits(end, col, point) for point in there)
+        return points[(norms(points - switcher.predicted(end, col)) <= params.max_prediction_error)
+                      & (norms(points - positions[end - 1, col]) <= params.max_distance)]
 
+    # every rope sample's strain as the call finds it, to tell where a run that ends hidden may have strayed
+    strain = switcher.reach.strains(positions)
     # runs of three or more samples that stop before the session does, at frame `end`
     end_frame, end_column = np.nonzero(present[2:-1] & present[1:-2] & present[:-3] & ~present[3:]
                                        & switcher.on_rope[None, :])
     for end, col in zip((end_frame + 3).tolist(), end_column.tolist()):
-        if present[end, col] or not present[end - 1, col] or not refuted(end, col):
-            continue  # changed by an exchange, or not refuted
+        if present[end, col] or not present[end - 1, col]:
+            continue  # changed by an exchange
         start = end - int(np.argmin(present[end - 1::-1, col])) if not present[:end, col].all() else 0
-        if not _switch_to_unused_at_pass(switcher, tree, separation, col, start, end):
-            _exchange_at_pass(switcher, col, start, end)
+        run, there = np.arange(start, end), going_on(end, col)
+        if len(there) and not any(switcher.fits(end, col, point) for point in there):  # refuted: it would stretch
+            if not _switch_to_unused_at_pass(switcher, tree, separation, col, run, end):
+                _exchange_at_pass(switcher, col, start, end)
+        elif not len(there):  # hidden: passes from which the run strains its rope by more than alpha on average
+            seen = ~np.isnan(strain[run, col])
+            total, count = np.cumsum(np.where(seen, strain[run, col], 0.0)[::-1]), np.cumsum(seen[::-1])
+            straining = run[(total > params.alpha * count)[::-1]]
+            _switch_to_unused_at_pass(switcher, tree, separation, col, straining, end, tauter=True)
     out_of_reach = switcher.reach.out_of_reach(positions) & switcher.on_rope[None, :]
     for col in np.nonzero(out_of_reach.any(axis=0))[0].tolist():
         for start, stop in _runs_across_small_gaps(present[:, col]):
             refuted_at = start + np.nonzero(out_of_reach[start:stop, col])[0]
             if len(refuted_at) and not switcher.reach.fits(positions, refuted_at[0], col, positions[refuted_at[0], col]):
-                _switch_to_unused_at_pass(switcher, tree, separation, col, start, int(refuted_at[0]), stop)
+                _switch_to_unused_at_pass(switcher, tree, separation, col, np.arange(start, refuted_at[0]),
+                                          int(refuted_at[0]), stop)
     return switcher.result(held_back)
 
 
@@ -852,7 +908,15 @@ def switch_at_jumps(
     continuation. A run before the jump that does not go on proves nothing:
     the trace's marker may just be hidden (dangling-ropes seed 58: taking
     the later run's way back through the unused data instead gave up 21
-    right samples).
+    right samples). But where the later run's way back through the unused
+    data (:meth:`_Switcher.way_back`, ``min_fill_run`` frames or more)
+    carries on to the trace's own sample before it, the run before the jump
+    is the stray one: the trace followed another marker from a pass, its
+    own marker went on unused, and the two growths of 3.4.4 across a gap
+    met on different markers. The trace gives up the run before the jump
+    back to where the way rejoins it and takes the way (dangling-ropes
+    seeds 31 and 100: a trace on the next rope's end for 40 frames from a
+    pass 1.2 cm off both markers; 99.97 and 99.80 -> 100 %).
 
     A trace found again after a small gap on a sample near its way (within
     ``min_jump``) may still be on another marker: where a continuation from
@@ -909,6 +973,11 @@ def switch_at_jumps(
                 continue
         if len(chain) >= params.min_fill_run:
             switcher.switch(col, frame + np.arange(length), start + np.arange(len(chain)), chain)
+        elif jumped and present[frame + 1, col]:  # the run before the jump goes nowhere: was it the stray one?
+            back, rejoins = switcher.way_back(frame, col)
+            if rejoins and len(back) >= params.min_fill_run:
+                rows = np.arange(frame - len(back), frame)
+                switcher.switch(col, rows, rows, back[::-1])
     return switcher.result(held_back)
 
 
