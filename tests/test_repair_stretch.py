@@ -112,6 +112,20 @@ def test_strain_is_the_mean_length_error_of_the_segments_a_point_would_make_with
     assert np.isnan(reach.strain(positions, np.arange(3), 3, point)).all()
 
 
+def test_strains_of_every_sample_are_strain_column_by_column():
+    # ropes in any column order, one of a single marker, and a column on no rope
+    structure = RopeStructure((np.arange(4), np.array([6, 4, 5]), np.array([7])),
+                              (np.full(3, 0.2), np.full(2, 0.3), np.zeros(0)))
+    reach = RopeReach(structure, 9, alpha=0.12)
+    rng = np.random.default_rng(1)
+    positions = rng.uniform(-0.5, 0.5, size=(40, 9, 3))
+    positions[rng.random((40, 9)) < 0.3] = np.nan
+    frames = np.arange(40)
+    expected = np.column_stack([reach.strain(positions, frames, column, positions[:, column]) for column in range(9)])
+    np.testing.assert_array_equal(reach.strains(positions), expected)
+    assert np.isnan(expected[:, [7, 8]]).all() and not np.isnan(expected).all()
+
+
 @pytest.mark.parametrize("alpha", [0.0, 1.0, float("nan"), -0.1])
 def test_bad_alpha_is_a_parameter_error(alpha):
     with pytest.raises(ParameterError, match="alpha"):
