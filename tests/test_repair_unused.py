@@ -215,6 +215,11 @@ def test_a_lost_rope_end_is_found_again_where_its_neighbour_says(ropes):
     assert (found.provenance[60:80, end] == Provenance.MISSING).all()
     np.testing.assert_array_equal(found.positions[80:, end], truth.positions[80:, end])
     assert left.n_points == 1
+    # the neighbour found again from the unused data itself (not measured there) says as much
+    provenance = traces.provenance.copy()
+    provenance[40:, 3] = Provenance.RECOVERED_UNUSED
+    found, _ = add_unused(traces.replace(provenance=provenance), cloud(truth.n_frames, points, truth.meta), structure)
+    np.testing.assert_array_equal(found.positions[80:, end], truth.positions[80:, end])
     # a run shorter than min_structure_run is no evidence: a glint can sit on the shell that long
     traces, points = _hidden_then_back_elsewhere(truth, end, slice(60, 80), truth.n_frames - 19)
     short, _ = add_unused(traces, cloud(truth.n_frames, points, truth.meta), structure)

@@ -242,19 +242,19 @@ def _lost_on_other_ropes(present: np.ndarray, rope_of: np.ndarray, frames: np.nd
     return ~present[frames] & (rope_of[None, :] >= 0) & (rope_of[None, :] != rope_of[columns][:, None])
 
 
-def _beside_measured(measured: np.ndarray, pairs: np.ndarray) -> np.ndarray:
-    """(F, M) bool: the samples with a measured rope neighbour (``measured (F, M)``, segments ``pairs (S, 2)``)."""
-    beside = np.zeros_like(measured)
+def _beside_anchors(anchors: np.ndarray, pairs: np.ndarray) -> np.ndarray:
+    """(F, M) bool: the samples with a rope neighbour in ``anchors (F, M)`` (segments ``pairs (S, 2)``)."""
+    beside = np.zeros_like(anchors)
     for a, b in pairs:
-        beside[:, a] |= measured[:, b]
-        beside[:, b] |= measured[:, a]
+        beside[:, a] |= anchors[:, b]
+        beside[:, b] |= anchors[:, a]
     return beside
 
 
-def _on_shells(positions: np.ndarray, measured: np.ndarray, frames: np.ndarray, points: np.ndarray, pairs: np.ndarray,
+def _on_shells(positions: np.ndarray, anchors: np.ndarray, frames: np.ndarray, points: np.ndarray, pairs: np.ndarray,
                rest: np.ndarray, alpha: float) -> np.ndarray:
-    """(N, M) bool: ``points (N, 3)`` in ``frames (N,)`` would keep every segment to a measured rope neighbour
-    of trace ``m`` within ``(1 - alpha, 1 + alpha)`` times its rest length, and trace ``m`` has such a neighbour.
+    """(N, M) bool: ``points (N, 3)`` in ``frames (N,)`` would keep every segment to a rope neighbour of trace
+    ``m`` in ``anchors (F, M)`` within ``(1 - alpha, 1 + alpha)`` times its rest length, and ``m`` has such a neighbour.
 
     A rope hanging in motion keeps its chords near their rest length, so
     this shell is where a lost marker is; eq. 3.4 alone bounds it only from
@@ -265,26 +265,29 @@ def _on_shells(positions: np.ndarray, measured: np.ndarray, frames: np.ndarray, 
     length = np.concatenate([rest, rest])
     offset = points[:, None] - positions[frames[:, None], other]  # (N, 2S, 3), NaN where other is missing
     distance = norms(offset)
-    known = measured[frames[:, None], other]
+    known = anchors[frames[:, None], other]
     fit = known & ((1.0 - alpha) * length < distance) & (distance <= (1.0 + alpha) * length)
     ends = np.zeros((len(own), positions.shape[1]))  # (2S, M): which trace each seen segment belongs to
     ends[np.arange(len(own)), own] = 1.0
-    n_measured, n_fit = known @ ends, fit @ ends
-    return (n_measured > 0) & (n_fit == n_measured)
+    n_known, n_fit = known @ ends, fit @ ends
+    return (n_known > 0) & (n_fit == n_known)
 
 
-def _on_structure(positions: np.ndarray, measured: np.ndarray, locations: np.ndarray, location_frames: np.ndarray,
+def _on_structure(positions: np.ndarray, locations: np.ndarray, location_frames: np.ndarray,
                   reach: RopeReach, params: UnusedParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(frames, columns, indices into ``locations``): unused locations where a lost rope trace's segments hold.
 
     A rope trace lost for long has neither a gap end near its marker nor a
     fill between two found neighbours to go by (a rope end, or two lost
     neighbours in a row: dangling-ropes seed 9, where three markers of one
-    rope were unused for up to 7 s while in view). Its measured neighbours
-    still say where it is: a gap sample of ``positions (F, M, 3)`` takes the
-    one location of ``locations (P, 3)`` (in frames ``location_frames (P,)``)
-    on its shell (:func:`_on_shells`) if that location is on no other gap
-    sample's shell there, within reach of no lost trace of another rope
+    rope were unused for up to 7 s while in view). Its found neighbours
+    still say where it is, measured or found again themselves (anchored on
+    measured ones alone, a rope lost from its end up stayed lost:
+    dangling-ropes seed 5 over 30 s, an end's neighbour measured in 80 of
+    471 frames and found again in 321). A gap sample of ``positions (F, M,
+    3)`` takes the one location of ``locations (P, 3)`` (in frames
+    ``location_frames (P,)``) on its shell (:func:`_on_shells`) if that
+    location is on no other gap sample's shell there, within reach of no lost trace of another rope
     (:meth:`~nrusd.repair.stretch.RopeReach.within_reach`) and not beside a
     found rope marker (a pass or a split duplicate), and such locations
     follow each other, each within ``min_jump`` of the last, for at least
@@ -295,25 +298,25 @@ def _on_structure(positions: np.ndarray, measured: np.ndarray, locations: np.nda
     if params.min_structure_run == 0 or not len(locations) or not len(pairs):
         return empty, empty, empty
     present = ~np.isnan(positions[..., 0])
-    asking = ~present & _beside_measured(measured, pairs)  # gap samples beside a measured rope neighbour
+    asking = ~present & _beside_anchors(present, pairs)  # gap samples beside a found rope neighbour
     offered = np.nonzero(asking.any(axis=1)[location_frames])[0]
     if not len(offered):
         return empty, empty, empty
     high = (1.0 + params.alpha) * rest
     separation = 10.0 * high.max() + 1e3  # frames far apart along a fourth axis: one tree for every frame
     tree = cKDTree(np.column_stack([locations[offered], location_frames[offered] * separation]))
-    near = []  # (frame, column, location) of locations within a segment's limit of a measured neighbour
+    near = []  # (frame, column, location) of locations within a segment's limit of a found neighbour
     crowded = np.zeros_like(asking)  # every candidate slot taken: no place to pick a marker from
     for s, (a, b) in enumerate(pairs):
         for own, other in ((a, b), (b, a)):
-            frame_index = np.nonzero(~present[:, own] & measured[:, other])[0]
+            frame_index = np.nonzero(~present[:, own] & present[:, other])[0]
             _, nearby = tree.query(np.column_stack([positions[frame_index, other], frame_index * separation]),
                                    k=STRUCTURE_CANDIDATES, distance_upper_bound=high[s])
             crowded[frame_index[nearby[:, -1] < len(offered)], own] = True
             slot, rank = np.nonzero(nearby < len(offered))
             near.append(np.stack([frame_index[slot], np.full(len(slot), own), offered[nearby[slot, rank]]]))
     frame_index, column, index = np.unique(np.concatenate(near, axis=1), axis=1)
-    shells = _on_shells(positions, measured, frame_index, locations[index], pairs, rest, params.alpha)
+    shells = _on_shells(positions, present, frame_index, locations[index], pairs, rest, params.alpha)
     fits = shells[np.arange(len(index)), column] & ~crowded[frame_index, column]
     # on no other gap sample's shell, and the only location on this one's
     rope_of = reach.rope_of
@@ -400,8 +403,7 @@ def add_unused(
             break
         # lost traces found again where their measured neighbours say, then grown like gap ends, until none is
         spare = np.nonzero(available)[0]
-        frames, columns, index = _on_structure(positions, provenance == Provenance.MEASURED, unused.positions[spare],
-                                               location_frames[spare], reach, params)
+        frames, columns, index = _on_structure(positions, unused.positions[spare], location_frames[spare], reach, params)
         if not len(frames):
             break
         take(frames, columns, spare[index])
@@ -426,7 +428,7 @@ def _grow_from_ends(positions: np.ndarray, provenance: np.ndarray, present: np.n
     measured = provenance == Provenance.MEASURED
     pairs, rest = reach.segments
     rope_of = reach.rope_of
-    anchored = _beside_measured(measured, pairs)
+    anchored = _beside_anchors(measured, pairs)
     for _ in range(params.max_rounds):
         slot, point = _points_in_frames(offsets, frames)
         keep = available[point]
