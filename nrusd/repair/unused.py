@@ -287,7 +287,8 @@ def _on_structure(positions: np.ndarray, locations: np.ndarray, location_frames:
     471 frames and found again in 321). A gap sample of ``positions (F, M,
     3)`` takes the one location of ``locations (P, 3)`` (in frames
     ``location_frames (P,)``) on its shell (:func:`_on_shells`) if that
-    location is on no other gap sample's shell there, within reach of no lost trace of another rope
+    location is on no other gap sample's shell there, within reach of no
+    lost trace of another rope
     (:meth:`~nrusd.repair.stretch.RopeReach.within_reach`) and not beside a
     found rope marker (a pass or a split duplicate), and such locations
     follow each other, each within ``min_jump`` of the last, for at least
@@ -401,7 +402,7 @@ def add_unused(
         _grow_from_ends(positions, provenance, present, available, unused, frames, columns, references, reach, params)
         if not from_structure:
             break
-        # lost traces found again where their measured neighbours say, then grown like gap ends, until none is
+        # lost traces found again where their found neighbours say, then grown like gap ends, until none is
         spare = np.nonzero(available)[0]
         frames, columns, index = _on_structure(positions, unused.positions[spare], location_frames[spare], reach, params)
         if not len(frames):
@@ -683,6 +684,14 @@ def _switcher(traces: LabeledTraces, unused: UnlabeledFrames | None, held_back: 
     return _Switcher(traces, unused, held_back, structure, params)
 
 
+def _mean_to_end(values: np.ndarray) -> np.ndarray:
+    """(N,): the mean of ``values (N,)`` from each index to the end, skipping NaN (NaN where all are)."""
+    seen = ~np.isnan(values)
+    total, count = np.cumsum(np.where(seen, values, 0.0)[::-1])[::-1], np.cumsum(seen[::-1])[::-1]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return total / count
+
+
 def _keeps_rope_tauter(switcher: _Switcher, col: int, frame: int, end: int, chain: list[int]) -> bool:
     """Whether the way ``chain`` from ``frame`` keeps ``col``'s rope segments ``taut_gain`` times nearer their rest
     lengths than its run does up to ``end`` (mean :meth:`RopeReach.strain` over the frames each is seen)."""
@@ -866,9 +875,7 @@ def switch_at_passes(
             if not _switch_to_unused_at_pass(switcher, tree, separation, col, run, end):
                 _exchange_at_pass(switcher, col, start, end)
         elif not len(there):  # hidden: passes from which the run strains its rope by more than alpha on average
-            seen = ~np.isnan(strain[run, col])
-            total, count = np.cumsum(np.where(seen, strain[run, col], 0.0)[::-1]), np.cumsum(seen[::-1])
-            straining = run[(total > params.alpha * count)[::-1]]
+            straining = run[_mean_to_end(strain[run, col]) > params.alpha]
             _switch_to_unused_at_pass(switcher, tree, separation, col, straining, end, tauter=True)
     out_of_reach = switcher.reach.out_of_reach(positions) & switcher.on_rope[None, :]
     for col in np.nonzero(out_of_reach.any(axis=0))[0].tolist():
