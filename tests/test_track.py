@@ -37,6 +37,7 @@ from nrusd.track import (
 from nrusd.track.actor import combined_traces
 from nrusd.track.forward_difference import predict_series
 from nrusd.track.structure import (
+    StructuralEstimate,
     order_along_rope,
     rest_lengths_in_motion,
     unbend_rest_lengths,
@@ -290,6 +291,78 @@ def test_actor_markers_come_out_as_their_own_traces_and_ropes_get_temporary_mark
     assert combined.n_markers == truth.n_markers and structure.n_ropes == len(ropes)
 
 
+def _pendulum_rope(hidden: dict[int, tuple[int, int]], seconds: float = 4.0, n_markers: int = 5,
+                   spacing: float = 0.2) -> UnlabeledFrames:
+    """A straight rope swinging as a pendulum from 1 s on, labeled; ``hidden`` = {marker: (first, stop) frames}."""
+    t = np.arange(int(seconds * RATE)) / RATE
+    ramp = np.clip(t - 1.0, 0.0, 0.5) / 0.5
+    theta = ramp * ramp * (3 - 2 * ramp) * 0.8 * np.sin(2 * np.pi * 0.6 * (t - 1.0))  # rad; the end peaks at 3 m/s
+    along = np.stack([np.sin(theta), -np.cos(theta), np.zeros_like(t)], axis=-1)  # (F, 3)
+    positions = np.array([0.0, 2.0, 0.0]) + along[:, None, :] * spacing * np.arange(1, n_markers + 1)[:, None]
+    chunks, labels = [], []
+    for i in range(len(t)):
+        seen = [m for m in range(n_markers) if not hidden.get(m, (0, 0))[0] <= i < hidden.get(m, (0, 0))[1]]
+        chunks.append(positions[i, seen])
+        labels.append(np.array(seen, dtype=np.int64))
+    built = UnlabeledFrames.from_frames(chunks, CaptureMeta(rate=RATE))
+    return UnlabeledFrames(built.positions, built.frame_offsets, built.meta, labels=np.concatenate(labels))
+
+
+def test_a_lost_rope_end_is_found_again_where_its_found_neighbours_put_it():
+    from nrusd.track.pipeline import label_ropes
+
+    # the two lowest markers hide one after the other for a second while the rope's end swings 1.3 m across:
+    # the end was last seen when its neighbour was already hidden, so eq. 3.5 had no chord from that sighting,
+    # and the neighbour's eq. 3.7 direction pointed at the end's stale estimate; the neighbour was found
+    # again 53 frames after it reappeared, the end never
+    frames = _pendulum_rope({3: (140, 240), 4: (142, 240)})
+    params = TrackParams(consensus=False, bridge_gaps=True)
+    tracked, structure = label_ropes(frames, params)
+    assert [len(r) for r in structure.ropes] == [5]
+    column_of = score_labeling(tracked.source, frames.labels).marker_of_trace.argsort()
+    for marker in (3, 4):
+        source = tracked.source[245:, column_of[marker]]
+        assert (source >= 0).all() and (frames.labels[source] == marker).all(), marker
+
+
+def test_the_structural_estimate_steps_from_a_found_neighbour_along_found_markers_only():
+    from nrusd.track.frame_loop import _structural_estimate
+
+    rope = RopeStructure.from_positions([np.arange(5)], np.array([[0.0, -0.2 * k, 0.0] for k in range(5)]))
+    estimate = StructuralEstimate(rope, 5)
+    assert estimate.neighbours[2].tolist() == [1, 3] and estimate.beyond[2].tolist() == [0, 4]
+    assert estimate.neighbours[0].tolist() == [-1, 1] and estimate.beyond[4].tolist() == [2, -1]
+    assert np.allclose(estimate.chords[2], 0.2) and np.isnan(estimate.chords[0, 0])
+    located = np.array([[0.0, 0.0, 0.0], [5.0, 5.0, 5.0], [0.1, -0.5, 0.0], [0.0, -0.6, 0.0], [0.0, -0.8, 0.0]])
+    seen = located + np.array([0.05, 0.0, 0.0])  # where each was last found
+
+    def estimated(t: int, found: np.ndarray) -> np.ndarray:
+        out = np.empty(3)
+        _structural_estimate(t, located, found, estimate.neighbours, estimate.beyond, estimate.chords, seen,
+                             1.0, 1.0, out)
+        return out
+
+    def step(start: np.ndarray, way: np.ndarray) -> np.ndarray:
+        return start + 0.2 * way / np.linalg.norm(way)
+
+    # marker 2 lost, the neighbour towards the anchor (1) lost as well: it steps its chord from marker 3
+    # (eq. 3.8) towards its own prediction blended with the rope's way up from marker 4 to 3 (eq. 3.7)
+    found = np.array([True, False, False, True, True])
+    assert np.allclose(estimated(2, found), step(located[3], (located[2] - located[3]) + (located[3] - located[4])))
+    # found on both sides: from the anchor side, towards the marker across, not along the rope
+    found[1] = True
+    assert np.allclose(estimated(2, found), step(located[1], (located[2] - located[1]) + (located[3] - located[1])))
+    # the anchored end steps towards where it was last found, not towards its prediction
+    found = np.array([False, True, True, True, True])
+    assert np.allclose(estimated(0, found), step(located[1], (seen[0] - located[1]) + (located[1] - located[2])))
+    # a found neighbour with nothing found beyond it: towards its prediction only
+    found = np.array([False, False, False, True, False])
+    assert np.allclose(estimated(2, found), step(located[3], located[2] - located[3]))
+    # no neighbour found: unknown, whatever the estimates of the neighbours
+    found = np.array([True, False, False, False, True])
+    assert np.isnan(estimated(2, found)).all()
+
+
 def test_rope_selection_is_validated():
     with pytest.raises(ParameterError, match="ids or a region"):
         RopeSelection()
@@ -475,33 +548,19 @@ def test_a_lost_trace_dropped_for_want_of_anchors_anchors_no_one():
     assert point_of.tolist() == [2, 0, 1]
 
 
-def test_the_ribbon_end_is_not_found_again_on_its_lost_neighbours_marker():
-    # seed 1: the wand whips the ribbon's last three markers out of reach one after the other; the end
-    # trace was found again on the marker beside it, anchored by that marker's trace, which was itself
-    # dropped in the same frame (94.98 % before)
-    _, result = chain_on_rig("ribbon", 1)
-    assert result.report["labeling"]["accuracy"] >= 0.999
-
-
-def test_a_ribbon_end_found_again_on_the_marker_two_along_hands_that_run_back_at_the_jump():
-    # seed 11: the whip loses the end and the two markers before it; the end was found again on the marker
-    # two along (both sit a segment from the marker between) and its gap grown back to its last sample:
-    # a 29 cm jump, while its own marker went on in the unused data (96.00 % before)
-    _, result = chain_on_rig("ribbon", 11)
-    assert result.report["labeling"]["accuracy"] >= 0.999
-    assert result.report["switched_at_jumps"] >= 1
-
-
-def test_a_ribbon_run_that_stretches_the_ribbon_and_that_nothing_explains_is_given_up():
+@pytest.mark.parametrize("seed", [1, 11, 22])
+def test_the_wand_whipping_the_ribbon_leaves_its_labels_right(seed):
     from nrusd.eval.traces import evaluate_traces
 
-    # seed 22: for the last 7 frames the first marker's trace held a wand marker, 1.19 x its segment from
-    # the next marker's extrapolation; no swap or switch explains it (99.80 %, 7 stretched segment-frames before)
-    scene, result = chain_on_rig("ribbon", 22)
-    scores = evaluate_traces(result.traces, scene.truth, result.structure)
-    assert scores["stretch"]["stretched_where_truth_is_not"] == 0
+    # seed 1: the wand whips the ribbon's last three markers out of reach one after the other; the end
+    # trace was found again on the marker beside it, anchored by that marker's trace, which was itself
+    # dropped in the same frame (94.98 % before). Seeds 11 and 22: the end found again on the marker two
+    # along, and a wand marker held by the first marker's trace, until switch_at_jumps and
+    # give_up_stretching_runs undid them (96.00 % and 99.80 % before); since eq. 3.10's N steps from
+    # found neighbours, the tracker keeps those ends itself
+    scene, result = chain_on_rig("ribbon", seed)
     assert result.report["labeling"]["accuracy"] >= 0.999
-    assert result.report["stretching_samples_given_up"] >= 7
+    assert evaluate_traces(result.traces, scene.truth, result.structure)["stretch"]["stretched_where_truth_is_not"] == 0
 
 
 def test_lost_jump_rope_traces_are_found_again_only_between_found_neighbours():

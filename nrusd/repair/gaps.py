@@ -191,23 +191,35 @@ def midpoint_point(m_i_start, m_i_end, m_j_start, m_j_end, m_j_mid, neighbour_di
     towards the preliminary ``m_i`` is ``(m~_i^c - m_j^c)``.
     """
     start = end = 0.0
+    preliminary = np.empty(3)
     for k in range(3):
         d_start, d_end = m_i_start[k] - m_j_start[k], m_i_end[k] - m_j_end[k]
         start += d_start * d_start
         end += d_end * d_end
+        preliminary[k] = 0.5 * (m_i_start[k] + m_i_end[k])  # eq. 3.6, corrected: average, not half the difference
     length = 0.5 * (np.sqrt(start) + np.sqrt(end))  # eq. 3.5
+    step_from_neighbour(m_j_mid, preliminary, length, neighbour_direction, has_direction, alpha, beta, out)
+
+
+@njit(cache=True)
+def step_from_neighbour(m_j, preliminary, length, neighbour_direction, has_direction, alpha, beta, out):
+    """Eq. 3.7-3.8 into ``out (3,)``: ``length`` metres from ``m_j (3,)`` along the blended direction.
+
+    The direction is ``Norm[alpha (m~_i - m_j) + beta neighbour_direction]``
+    (eq. 3.7, sign corrected, DESIGN.md), the beta term dropped unless
+    ``has_direction`` and ``neighbour_direction (3,)`` is finite.
+    """
     usable = has_direction and np.isfinite(neighbour_direction).all()
     direction = np.empty(3)
     norm = 0.0
     for k in range(3):
-        preliminary = 0.5 * (m_i_start[k] + m_i_end[k])  # eq. 3.6, corrected: average, not half the difference
-        direction[k] = alpha * (preliminary - m_j_mid[k])  # eq. 3.7, corrected sign: from m_j towards m~_i
-        if has_direction:
-            direction[k] += beta * (neighbour_direction[k] if usable else 0.0)
+        direction[k] = alpha * (preliminary[k] - m_j[k])  # eq. 3.7, corrected sign: from m_j towards m~_i
+        if usable:
+            direction[k] += beta * neighbour_direction[k]
         norm += direction[k] * direction[k]
     norm = np.sqrt(norm)
     for k in range(3):
-        out[k] = m_j_mid[k] + length * (direction[k] / norm if norm > 0 else 0.0)  # eq. 3.8
+        out[k] = m_j[k] + length * (direction[k] / norm if norm > 0 else 0.0)  # eq. 3.8
 
 
 # cubic-spline influence decays by 2 - sqrt(3) ~ 0.27 per knot, so knots beyond this many on each side of a

@@ -20,7 +20,7 @@ import numpy as np
 from numba import njit, objmode
 from scipy.optimize import linear_sum_assignment
 
-from nrusd.repair.gaps import midpoint_point
+from nrusd.repair.gaps import step_from_neighbour
 
 # assignment rules, as TrackParams.assignment names them (ASSIGNMENTS order)
 NEAREST, CONFLICTS, OPTIMAL = 0, 1, 2
@@ -505,33 +505,46 @@ def _update_residuals(residual, candidates, current, matched, gap_length, n_hist
 
 
 @njit(cache=True)
-def _structural_estimate(t, located, adjacent, across_from, across_to, seen_i, seen_j, alpha, beta, out):
+def _structural_estimate(t, located, found, neighbours, beyond, chords, seen, alpha, beta, out):
     """The ``N`` of eq. 3.10 for trace ``t`` into ``out (3,)``: where its rope's shape puts it (eq. 3.5-3.8).
 
-    For a lost marker ``i`` with an adjacent marker ``j`` on its rope, eq. 3.5
-    has only one known end, the last sighting ``k`` of ``i`` (``seen_i``, with
-    ``j`` then at ``seen_j``), so the segment length is ``||m_i^k - m_j^k||``
-    and the preliminary position is ``m_i^k`` (the motion term ``V`` enters
-    through eq. 3.10 instead). The direction (eq. 3.7) blends the way from
-    ``m_j`` now towards ``m~_i`` with the direction from ``m_j`` across to
-    the marker on ``i``'s other side (or, at a rope end, from the marker
-    beyond ``j`` to ``j``). NaN where unknown.
+    Eq. 3.8 steps from a neighbour ``m_j`` known over the gap ("complete
+    over the same span", 3.4.3); here that is a rope neighbour ``found
+    (N,)`` in this frame, the one towards the anchored end first, at its
+    location in ``located (N, 3)``. With neither found, ``N`` is unknown
+    and the trace goes on by ``V``: a neighbour's own estimate would carry
+    its error on to the next marker, and a lost end would step from it onto
+    its lost neighbour's marker. The step is the segment's chord when both
+    markers were last found (``chords (N, 2)``, eq. 3.5 with its one known
+    end). Eq. 3.6's preliminary ``m~_i`` is ``i``'s own prediction,
+    which in a gap is the last frame's ``F`` and moves with the rope, where
+    its last sighting (``seen (N, 3)``) lags the rope by the whole gap; only
+    a rope's anchored end, a segment from a bar, hook or hand, keeps to its
+    last sighting. Eq. 3.7's second direction runs between two found
+    markers: from ``j`` across to the marker on ``i``'s other side or,
+    failing that, along the rope from the marker beyond ``j`` to ``j``.
+    NaN where unknown.
     """
-    j = adjacent[t]
-    if j < 0:
+    side = 0 if neighbours[t, 0] >= 0 and found[neighbours[t, 0]] else 1  # towards the anchored end first
+    j, other = neighbours[t, side], neighbours[t, 1 - side]
+    if j < 0 or not found[j]:
         out[:] = np.nan
         return
+    further = beyond[t, side]
     across = np.full(3, np.nan)
-    if across_from[t] >= 0:
-        across[:] = located[across_to[t]] - located[across_from[t]]
-    midpoint_point(seen_i[t], seen_i[t], seen_j[t], seen_j[t], located[j], across, True, alpha, beta, out)
+    if other >= 0 and found[other]:
+        across[:] = located[other] - located[j]
+    elif further >= 0 and found[further]:
+        across[:] = located[j] - located[further]
+    preliminary = seen[t] if neighbours[t, 0] < 0 else located[t]
+    step_from_neighbour(located[j], preliminary, chords[t, side], across, True, alpha, beta, out)
 
 
 @njit(cache=True)
 def track_frames(start, stop, positions, offsets, history, n_history, gap_length, n_temporary, residual, adaptive,
                  order_of, table, rules, n_traces, search_radius, radius_growth, max_coast_frames, anchor_after_frames,
                  fold_lookback, decay,
-                 pairs, limits, segments_of, anchors_needed, body_links, body_limits, enabled, emit, adjacent, across_from, across_to, seen_i, seen_j, alpha, beta,
+                 pairs, limits, segments_of, anchors_needed, body_links, body_limits, enabled, emit, neighbours, beyond, chords, seen, alpha, beta,
                  source, temporary_positions, is_temporary):
     """Label frames ``start..stop-1``, carrying the per-trace state (updated in place) from frame to frame.
 
@@ -540,8 +553,9 @@ def track_frames(start, stop, positions, offsets, history, n_history, gap_length
     predicted in a gap), ``n_history`` rows that hold a location,
     ``gap_length`` frames since the last match, ``n_temporary`` consecutive
     temporary markers (3.4.5), ``residual (S, N)`` for the adaptive order,
-    and ``seen_i``/``seen_j (N, 3)`` the last sighting of each rope trace and
-    its neighbour (eq. 3.5's ``k``). ``radius_growth`` is metres per frame in
+    ``chords (N, 2)`` each rope trace's segments to its ``neighbours (N,
+    2)`` when last found whole and ``seen (N, 3)`` where it was last found
+    (eq. 3.5's ``k``). ``radius_growth`` is metres per frame in
     a gap. A rope trace in a gap for more than ``anchor_after_frames`` is
     found again only next to found rope neighbours, a trace on no rope after
     ``max_coast_frames`` only where its body links hold. Two rope neighbours
@@ -551,7 +565,8 @@ def track_frames(start, stop, positions, offsets, history, n_history, gap_length
     ``anchors_needed (N,)`` the found neighbours a lost trace needs,
     ``body_links (K, 2)``/``body_limits (K, 2)`` the anchors of traces on no
     rope and their squared (low, high) lengths;
-    ``enabled (N,)`` marks the traces bridged through gaps by eq. 3.10.
+    ``enabled (N,)`` marks the traces bridged through gaps by eq. 3.10,
+    ``beyond (N, 2)`` the marker past each neighbour (:func:`_structural_estimate`).
     Writes ``source[i]`` and, with ``emit``, ``temporary_positions[i]`` and ``is_temporary[i]``.
     """
     n_all = history.shape[1]
@@ -604,7 +619,7 @@ def track_frames(start, stop, positions, offsets, history, n_history, gap_length
             if not len(located):
                 located = np.where(np.expand_dims(matched, 1), current, predicted)
             weight = 1.0 / n_temporary[t]
-            _structural_estimate(t, located, adjacent, across_from, across_to, seen_i, seen_j, alpha, beta, structural)
+            _structural_estimate(t, located, matched, neighbours, beyond, chords, seen, alpha, beta, structural)
             for k in range(3):
                 if np.isfinite(structural[k]):
                     next_history[t, k] = weight * predicted[t, k] + (1 - weight) * structural[k]
@@ -637,12 +652,13 @@ def track_frames(start, stop, positions, offsets, history, n_history, gap_length
                 if need[t] and not matched[t]:
                     temporary_positions[i, t] = next_history[t]
                     is_temporary[i, t] = True
-        # remember where each matched marker and its neighbour were (the k of eq. 3.5)
+        # remember where each found marker was and the chords of its segments found whole (the k of eq. 3.5)
         for t in range(n_all):
             if matched[t]:
-                seen_i[t] = current[t]
-                if adjacent[t] >= 0:
-                    seen_j[t] = current[adjacent[t]]
+                seen[t] = current[t]
+                for s in range(2):
+                    if neighbours[t, s] >= 0 and matched[neighbours[t, s]]:
+                        chords[t, s] = np.sqrt(_squared_distance(current[t], current[neighbours[t, s]]))
             source[i, t] = lo + point_of[t] if matched[t] else -1
         if adaptive:
             _update_residuals(residual, candidates, current, matched, gap_length, n_history, decay)

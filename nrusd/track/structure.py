@@ -218,14 +218,15 @@ def structure_from_ids(
 
 
 class StructuralEstimate:
-    """Who steers a lost rope marker in eq. 3.10's ``N`` term (eq. 3.5-3.8), and its last sightings.
+    """Who steers a lost rope marker in eq. 3.10's ``N`` term (eq. 3.5-3.8), and its segments' last chords.
 
-    For a lost marker ``i``: the adjacent marker ``j`` on its rope, and the
-    two markers whose difference gives eq. 3.7's second direction (from
-    ``j`` across to the marker on ``i``'s other side or, at a rope end, from
-    the marker beyond ``j`` to ``j``); ``seen_i``/``seen_j (M, 3)`` hold
-    where ``i`` and ``j`` were when ``i`` was last seen (eq. 3.5's ``k``),
-    updated by the tracker. The estimate itself is
+    For a lost marker ``i``: its two rope neighbours (``neighbours (M, 2)``,
+    towards the anchored end and away from it, -1 for none), the marker
+    beyond each (``beyond (M, 2)``), ``chords (M, 2)``, the length of each
+    segment when both its markers were last found (eq. 3.5's
+    ``||m_i^k - m_j^k||``; the rest length until then), and ``seen (M, 3)``,
+    where each marker was last found; the tracker updates the last two.
+    The estimate itself is
     :func:`nrusd.track.frame_loop._structural_estimate`.
 
     Parameters
@@ -245,28 +246,23 @@ class StructuralEstimate:
                  *, emit_temporary: bool = False) -> None:
         self.emit_temporary = emit_temporary
         self.enabled = np.zeros(n_traces, dtype=bool)
-        self.adjacent = np.full(n_traces, -1, dtype=np.int64)  # j
-        self.across_from = np.full(n_traces, -1, dtype=np.int64)  # start of the eq. 3.7 direction
-        self.across_to = np.full(n_traces, -1, dtype=np.int64)  # end of the eq. 3.7 direction
-        for rope in structure.ropes:
+        self.neighbours = np.full((n_traces, 2), -1, dtype=np.int64)
+        self.beyond = np.full((n_traces, 2), -1, dtype=np.int64)
+        self.chords = np.full((n_traces, 2), np.nan)
+        for rope, rest in zip(structure.ropes, structure.rest_lengths):
             self.enabled[rope] = True
             for place, column in enumerate(rope):
-                if len(rope) < 2:
-                    continue
-                j = rope[place - 1] if place > 0 else rope[1]
-                other = rope[place + 1] if 0 < place < len(rope) - 1 else -1
-                self.adjacent[column] = j
-                if other >= 0:
-                    self.across_from[column], self.across_to[column] = j, other
-                elif len(rope) >= 3:
-                    beyond = rope[place - 2] if place > 0 else rope[2]
-                    self.across_from[column], self.across_to[column] = beyond, j
+                for side, step in ((0, -1), (1, 1)):
+                    if 0 <= place + step < len(rope):
+                        self.neighbours[column, side] = rope[place + step]
+                        self.chords[column, side] = rest[min(place, place + step)]
+                    if 0 <= place + 2 * step < len(rope):
+                        self.beyond[column, side] = rope[place + 2 * step]
         self.alpha, self.beta = alpha, beta
-        self.seen_i = np.full((n_traces, 3), np.nan)
-        self.seen_j = np.full((n_traces, 3), np.nan)
+        self.seen = np.full((n_traces, 3), np.nan)
 
     def repeated(self, n_copies: int, copies_enabled: Sequence[bool] | None = None) -> StructuralEstimate:
-        """The same estimate, with fresh sightings, over ``n_copies`` copies of the traces stacked side by side.
+        """The same estimate (its chords, fresh sightings) over ``n_copies`` copies of the traces side by side.
 
         ``copies_enabled (n_copies,)`` turns it off for some copies (on for all when None).
         """
@@ -275,8 +271,9 @@ class StructuralEstimate:
                                   emit_temporary=self.emit_temporary)
         on = np.ones(n_copies, dtype=bool) if copies_enabled is None else np.asarray(copies_enabled, dtype=bool)
         copy.enabled = np.tile(self.enabled, n_copies) & np.repeat(on, n_traces)
-        shift = np.repeat(np.arange(n_copies) * n_traces, n_traces)
-        for name in ("adjacent", "across_from", "across_to"):
-            column = np.tile(getattr(self, name), n_copies)
+        shift = np.repeat(np.arange(n_copies) * n_traces, n_traces)[:, None]
+        for name in ("neighbours", "beyond"):
+            column = np.tile(getattr(self, name), (n_copies, 1))
             setattr(copy, name, np.where(column >= 0, column + shift, -1))
+        copy.chords = np.tile(self.chords, (n_copies, 1))
         return copy

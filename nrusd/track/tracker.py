@@ -106,7 +106,9 @@ class TrackParams:
         metadata={"help": "steered pass (3.4): label with three variants of the second round and keep only the "
                           "samples they agree on; the others become unused data for 3.4.4"})
     bridge_gaps: bool = field(
-        default=False,  # eq. 3.10 for every rope trace in a gap: more recall, but measured less accurate on the rigs
+        # eq. 3.10 in every tracker of the consensus: dangling-ropes seeds 1-100, rope recall 0.87 -> 0.92 but
+        # 94 -> 84 seeds >= 99.9 %: trackers that all bridge share their wrong finds, and the consensus keeps them
+        default=False,
         metadata={"help": "steer the search for a marker in a gap by its rope neighbours (eq. 3.10)"})
     consensus_bridge: bool = field(
         default=True,  # dangling-ropes seeds 1-20: 16 -> 18 of 20 at >= 99.9 %, worst 97.24 -> 98.51 % (tools/bench_track.py)
@@ -383,8 +385,8 @@ def track_from_prefix(
                      residual, params.adaptive_order, order_of, table, rules, n_traces,
                      params.search_radius, params.search_radius * params.gap_radius_growth, params.max_coast_frames,
                      params.anchor_after_frames, params.fold_lookback,
-                     params.order_residual_decay, pairs, limits, segments_of, anchors_needed, links, link_limits, temporary.enabled, emit, temporary.adjacent,
-                     temporary.across_from, temporary.across_to, temporary.seen_i, temporary.seen_j,
+                     params.order_residual_decay, pairs, limits, segments_of, anchors_needed, links, link_limits, temporary.enabled, emit, temporary.neighbours,
+                     temporary.beyond, temporary.chords, temporary.seen,
                      temporary.alpha, temporary.beta, source, temporary_positions, is_temporary)
         if progress is not None and stop - start == step:
             progress(step)
