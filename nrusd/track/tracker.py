@@ -106,8 +106,8 @@ class TrackParams:
         metadata={"help": "steered pass (3.4): label with three variants of the second round and keep only the "
                           "samples they agree on; the others become unused data for 3.4.4"})
     bridge_gaps: bool = field(
-        # eq. 3.10 in every tracker of the consensus: dangling-ropes seeds 1-100, rope recall 0.87 -> 0.92 but
-        # 94 -> 84 seeds >= 99.9 %: trackers that all bridge share their wrong finds, and the consensus keeps them
+        # eq. 3.10 in every tracker of the consensus: dangling-ropes seeds 1-100, rope recall 0.872 -> 0.920 but
+        # 94 -> 83 seeds >= 99.9 %: trackers that all bridge share their wrong finds, and the consensus keeps them
         default=False,
         metadata={"help": "steer the search for a marker in a gap by its rope neighbours (eq. 3.10)"})
     consensus_bridge: bool = field(
