@@ -4,9 +4,9 @@ from __future__ import annotations
 import json
 
 import numpy as np
-from pxr import UsdGeom
+from pxr import Usd, UsdGeom
 
-from nrusd.capture.model import Provenance
+from nrusd.capture.model import Provenance, UnlabeledFrames
 from nrusd.usd import TRACES_PATH, UNUSED_PATH, LayerProvenance, check_file, open_stage, read_markers, read_per_trace, read_traces, write_markers_layer
 from nrusd.usd.rope import ROPES_PATH, read_rope_curves
 from nrusd.eval.track_scenes import swinging_ropes
@@ -92,6 +92,19 @@ def test_rope_bad_inputs_give_one_line_and_no_output(tmp_path, run_cli):
         ((source, "--rope-width", "0"), "rope-width"),
         ((source, "--rope-ids", "1", "--ropes", no_ropes), "ropes"),
     ]
+    # a layer in other units or axes than nrusd's (metres, Y up) is refused, not misread
+    for name, edit, message in (("cm", lambda stage: UsdGeom.SetStageMetersPerUnit(stage, 0.01), "metersPerUnit 0.01"),
+                                ("zup", lambda stage: UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z), "upAxis Z")):
+        path = tmp_path / f"{name}.usda"
+        write_markers_layer(path, frames, LayerProvenance(tool="test"))
+        stage = Usd.Stage.Open(str(path))
+        edit(stage)
+        stage.Save()
+        cases.append(((path,), message))
+    in_mm = tmp_path / "mm.usda"  # millimetres that say they are metres
+    write_markers_layer(in_mm, UnlabeledFrames(frames.positions * 1000, frames.frame_offsets, frames.meta),
+                        LayerProvenance(tool="test"))
+    cases.append(((in_mm,), "wrong units?"))
     for args, message in cases:
         code, _, err = run_cli("rope", *args, "-o", out, "-q")
         lines = err.strip().splitlines()

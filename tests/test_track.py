@@ -244,6 +244,25 @@ def test_structure_separates_ropes_hanging_as_close_as_their_markers(spacing, pa
     assert sorted(tuple(marker_of[r]) for r in isotropic.ropes) != found
 
 
+@pytest.mark.parametrize("n_markers, params", [
+    (8, TrackParams()), (5, TrackParams()),
+    # markers farther apart along a rope than the default grouping links vertically (0.32 m) come out ropes of
+    # their own ('nrusd track' notes it); the number of ropes (0.5 m apart, with a lower hang weight) groups them
+    (3, TrackParams(n_ropes=5)), (2, TrackParams(n_ropes=5, hang_weight=0.25))])
+def test_the_dangling_ropes_rigs_structure_is_found_for_its_marker_count(n_markers, params):
+    from nrusd.capture.rigs import make_scene
+
+    # five 1 m ropes 0.2 m apart, their markers 0.14 m (8) to 0.5 m (2) apart along each
+    scene = make_scene("dangling-ropes", seed=2, duration=2.0, n_markers=n_markers)
+    result = track_markers(scene.frames, TrackParams(stationary_seconds=scene.stationary_frames / scene.rate))
+    structure = infer_rope_structure(result.traces, result.stationary_frames, params)
+    marker_of = score_labeling(result.source, scene.frames.labels).marker_of_trace
+    assert sorted(tuple(marker_of[r]) for r in structure.ropes) == sorted(tuple(r) for r in scene.structure.ropes)
+    if params.n_ropes:  # by the default link distance alone, at least one marker is a rope of its own
+        alone = infer_rope_structure(result.traces, result.stationary_frames, TrackParams())
+        assert min(len(rope) for rope in alone.ropes) == 1
+
+
 def test_order_along_a_curled_rope_follows_the_rope_not_height():
     angle = np.linspace(0, 1.5 * np.pi, 9)  # a rope lying in a three-quarter circle, anchored high
     rest = np.stack([np.cos(angle), 1.0 + np.sin(angle) * 0.3 + 0.5 * (angle == 0), np.sin(angle)], axis=1)

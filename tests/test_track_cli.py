@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -56,6 +57,17 @@ def test_track_writes_a_checked_layer_over_its_input(tmp_path, run_cli):
     recorded = stage.GetRootLayer().customLayerData["nrusd"]
     assert recorded["tool"] == "track" and recorded["parameters"]["track"]["order"] == 3
     assert recorded["parameters"]["track"]["search_radius"] == 0.05
+
+
+def test_track_notes_ropes_of_a_single_marker(tmp_path, run_cli):
+    frames, _, _ = swinging_ropes(20, 2.0)
+    source = markers_layer(tmp_path / "markers.usdc", frames)
+    code, _, stderr = run_cli("track", source, "-o", tmp_path / "traces.usda", "-q")
+    assert code == 0 and "single marker" not in stderr
+    code, _, stderr = run_cli("track", source, "-o", tmp_path / "linked.usda", "-q", "--rope-link-distance", "0.01")
+    assert code == 0, stderr
+    # every marker a rope of its own (the anchored ones, never moving, then go as glints)
+    assert re.search(r"nrusd track: note: (\d+) of \1 ropes hold a single marker", stderr)
 
 
 def test_track_separates_an_actor_by_region_and_reads_a_params_file(tmp_path, run_cli, scene):

@@ -96,10 +96,11 @@ def guess_unit(positions: np.ndarray) -> tuple[str, str]:
     )
 
 
-def check_magnitudes(positions_m: np.ndarray, unit: str, where: str) -> None:
+def check_magnitudes(positions_m: np.ndarray, unit: str, where: str, hint: str = "try --units") -> None:
     """CaptureContentError ``wrong units?`` if converted coordinates are absurdly far from the origin.
 
-    ``positions_m`` is ``(P, 3)`` finite samples in metres (the readers' blocks hold no NaN).
+    ``positions_m`` is ``(P, 3)`` finite samples in metres (the readers' blocks hold no NaN);
+    ``hint`` ends the message.
     """
     if len(positions_m) == 0:
         return
@@ -107,7 +108,7 @@ def check_magnitudes(positions_m: np.ndarray, unit: str, where: str) -> None:
     if largest > MAX_COORDINATE_M:
         raise CaptureContentError(
             f"{where}: coordinates reach {largest:.3g} m after reading them as {unit} "
-            f"(more than {MAX_COORDINATE_M:g} m from the origin): wrong units? (try --units)"
+            f"(more than {MAX_COORDINATE_M:g} m from the origin): wrong units? ({hint})"
         )
 
 

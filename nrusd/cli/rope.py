@@ -111,7 +111,11 @@ def write_rope_reconstruction(path: Path, input_path: Path, reconstruction, prov
 def run(args: argparse.Namespace) -> int:
     from nrusd.cli.common import progress_bar
     from nrusd.cli.repair import report_convergence
-    from nrusd.cli.track import read_input_markers, rope_selection_from_args
+    from nrusd.cli.track import (
+        note_single_marker_ropes,
+        read_input_markers,
+        rope_selection_from_args,
+    )
     from nrusd.errors import ParameterError, require
     from nrusd.track.pipeline import reconstruct_ropes
     from nrusd.usd import LayerProvenance, check_output_path
@@ -125,6 +129,8 @@ def run(args: argparse.Namespace) -> int:
     with progress_bar(args, frames.n_frames, "rope") as bar:
         reconstruction = reconstruct_ropes(frames, params, rope_selection=selection, user_ropes=user_ropes,
                                            reverse=args.reverse, progress=bar.update)
+    if user_ropes is None:
+        note_single_marker_ropes("rope", reconstruction.structure)
     report = reconstruction.report
     summary = {key: report[key]
                for key in ("rounds", "converged", "swaps", "recovered_unused", "stretching_samples_given_up",

@@ -83,6 +83,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_progress_arg(parser)
 
 
+def note_single_marker_ropes(tool: str, structure) -> None:
+    """One line on stderr where the prefix grouping (3.4) left ropes of a single marker among several ropes.
+
+    Markers farther apart along a rope than the grouping links (vertically
+    ``rope_link_distance / hang_weight``), or ropes hanging closer together
+    than ``rope_link_distance``, come out as one-marker ropes or as one rope;
+    the first shows, and the user can say what the scene is.
+    """
+    single = sum(len(rope) == 1 for rope in structure.ropes)
+    if single and structure.n_ropes > 1:
+        sys.stderr.write(f"nrusd {tool}: note: {single} of {structure.n_ropes} ropes hold a single marker; if that is "
+                         "not the scene, give --n-ropes, --rope-link-distance, --hang-weight or --ropes\n")
+
+
 def read_input_markers(path: Path):
     """The raw markers of ``path`` (/Capture/Markers) as UnlabeledFrames."""
     from nrusd.usd import MARKERS_PATH, open_stage, read_markers
@@ -109,6 +123,7 @@ def run(args: argparse.Namespace) -> int:
     with progress_bar(args, frames.n_frames, "track") as bar:
         labeled = label_rope_scene(frames, params, rope_selection=selection, reverse=args.reverse, progress=bar.update)
     traces, structure = labeled.tracked.traces, labeled.structure
+    note_single_marker_ropes("track", structure)
     if labeled.actor is not None:
         traces, structure = combined_traces(traces, labeled.actor.traces, structure)
     per_trace = structure_to_per_trace(structure, traces.n_markers)

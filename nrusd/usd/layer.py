@@ -172,6 +172,27 @@ def open_stage(path: str | os.PathLike) -> Usd.Stage:
     return stage
 
 
+def require_metres_y_up(stage: Usd.Stage) -> None:
+    """LayerContentError unless ``stage`` is in metres with Y up, as nrusd reads and writes every layer.
+
+    Nothing is converted on reading: an output sublayers its input, and a
+    sublayer's units do not compose, so a layer in centimetres or Z up would
+    not line up under its own results. An unauthored metersPerUnit counts as
+    metres (USD's fallback, centimetres, would refuse the point caches that
+    leave it out); :func:`~nrusd.usd.read_markers` then checks the magnitudes.
+    """
+    problems = []
+    meters_per_unit, up_axis = UsdGeom.GetStageMetersPerUnit(stage), UsdGeom.GetStageUpAxis(stage)
+    if UsdGeom.StageHasAuthoredMetersPerUnit(stage) and abs(meters_per_unit - 1.0) > 1e-9:
+        problems.append(f"metersPerUnit {meters_per_unit:g}")
+    if up_axis != UsdGeom.Tokens.y:
+        problems.append(f"upAxis {up_axis}")
+    if problems:
+        raise LayerContentError(f"{stage.GetRootLayer().identifier}: {' and '.join(problems)}, but nrusd layers are "
+                                "in metres with Y up: rescale or rotate the layer, or ingest the capture with "
+                                "'nrusd ingest'")
+
+
 def get_prim(stage: Usd.Stage, prim_path: str, type_name: str | None = None) -> Usd.Prim:
     """The prim at ``prim_path``; a LayerContentError naming file and prim if absent or mistyped."""
     prim = stage.GetPrimAtPath(prim_path)

@@ -17,9 +17,10 @@ import numpy as np
 from pxr import Sdf, Usd, UsdGeom, Vt
 
 from nrusd.capture.model import CaptureMeta, LabeledTraces, Provenance, UnlabeledFrames
+from nrusd.capture.units import check_magnitudes
 from nrusd.errors import LayerContentError
 from nrusd.usd.capture_api import read_capture_meta
-from nrusd.usd.layer import get_prim
+from nrusd.usd.layer import get_prim, require_metres_y_up
 
 MARKER_WIDTH = 0.014  # m: a 14 mm passive marker, the common size in optical capture
 PROVENANCE_PRIMVAR = "nrusd:provenance"
@@ -104,12 +105,18 @@ def read_markers(stage: Usd.Stage, prim_path: str, meta: CaptureMeta | None = No
     """Read a Points prim's time-sampled points as an :class:`UnlabeledFrames` capture.
 
     ``meta`` defaults to the ``NrCaptureAPI`` metadata found on the prim or its ancestors.
+    The stage must be in metres with Y up (:func:`~nrusd.usd.layer.require_metres_y_up`),
+    and its points within ``MAX_COORDINATE_M`` of the origin.
     """
+    require_metres_y_up(stage)
     prim = get_prim(stage, prim_path, "Points")
     attr = UsdGeom.Points(prim).GetPointsAttr()
     if not attr.HasAuthoredValue():
         raise LayerContentError(f"{stage.GetRootLayer().identifier}: {prim_path} has no points")
     positions, offsets = _read_frames(stage, attr, _n_frames(stage), np.float64, 3)
+    check_magnitudes(positions[np.isfinite(positions).all(axis=1)], "m",
+                     f"{stage.GetRootLayer().identifier}: {prim_path}",
+                     hint="the layer is read in metres: rescale one in millimetres or centimetres")
     return UnlabeledFrames(positions=positions, frame_offsets=offsets, meta=meta or read_capture_meta(prim))
 
 
@@ -167,7 +174,11 @@ def define_traces(
 
 
 def read_traces(stage: Usd.Stage, prim_path: str, meta: CaptureMeta | None = None) -> LabeledTraces:
-    """Read a traces Points prim back into :class:`LabeledTraces` (NaN where nothing is authored)."""
+    """Read a traces Points prim back into :class:`LabeledTraces` (NaN where nothing is authored).
+
+    The stage must be in metres with Y up (:func:`~nrusd.usd.layer.require_metres_y_up`).
+    """
+    require_metres_y_up(stage)
     prim = get_prim(stage, prim_path, "Points")
     where = f"{stage.GetRootLayer().identifier}: {prim_path}"
     ids_attr = prim.GetAttribute("nrusd:traceIds")
