@@ -4,7 +4,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
-from pxr import Usd, UsdGeom
+from pxr import Usd, UsdGeom, Vt
 
 from nrusd.capture.model import Provenance, UnlabeledFrames
 from nrusd.usd import TRACES_PATH, UNUSED_PATH, LayerProvenance, check_file, open_stage, read_markers, read_per_trace, read_traces, write_markers_layer
@@ -92,9 +92,16 @@ def test_rope_bad_inputs_give_one_line_and_no_output(tmp_path, run_cli):
         ((source, "--rope-width", "0"), "rope-width"),
         ((source, "--rope-ids", "1", "--ropes", no_ropes), "ropes"),
     ]
+    def spoil_a_point(stage):
+        points = UsdGeom.Points(stage.GetPrimAtPath("/Capture/Markers")).GetPointsAttr()
+        values = np.array(points.Get(120.0))
+        values[0, 1] = np.inf
+        points.Set(Vt.Vec3fArray.FromNumpy(values), 120.0)
+
     # a layer in other units or axes than nrusd's (metres, Y up) is refused, not misread
     for name, edit, message in (("cm", lambda stage: UsdGeom.SetStageMetersPerUnit(stage, 0.01), "metersPerUnit 0.01"),
-                                ("zup", lambda stage: UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z), "upAxis Z")):
+                                ("zup", lambda stage: UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z), "upAxis Z"),
+                                ("inf", spoil_a_point, "NaN or inf, the first at time code 120")):
         path = tmp_path / f"{name}.usda"
         write_markers_layer(path, frames, LayerProvenance(tool="test"))
         stage = Usd.Stage.Open(str(path))

@@ -110,13 +110,17 @@ def read_markers(stage: Usd.Stage, prim_path: str, meta: CaptureMeta | None = No
     """
     require_metres_y_up(stage)
     prim = get_prim(stage, prim_path, "Points")
+    where = f"{stage.GetRootLayer().identifier}: {prim_path}"
     attr = UsdGeom.Points(prim).GetPointsAttr()
     if not attr.HasAuthoredValue():
-        raise LayerContentError(f"{stage.GetRootLayer().identifier}: {prim_path} has no points")
+        raise LayerContentError(f"{where} has no points")
     positions, offsets = _read_frames(stage, attr, _n_frames(stage), np.float64, 3)
-    check_magnitudes(positions[np.isfinite(positions).all(axis=1)], "m",
-                     f"{stage.GetRootLayer().identifier}: {prim_path}",
-                     hint="the layer is read in metres: rescale one in millimetres or centimetres")
+    broken = ~np.isfinite(positions).all(axis=1)
+    if broken.any():
+        frame = int(np.searchsorted(offsets, np.argmax(broken), side="right")) - 1
+        raise LayerContentError(f"{where}: {int(broken.sum())} point(s) are NaN or inf, the first at time code "
+                                f"{stage.GetStartTimeCode() + frame:g}")
+    check_magnitudes(positions, "m", where, hint="the layer is read in metres: rescale one in millimetres or centimetres")
     return UnlabeledFrames(positions=positions, frame_offsets=offsets, meta=meta or read_capture_meta(prim))
 
 
