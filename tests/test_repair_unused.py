@@ -226,6 +226,26 @@ def test_a_lost_rope_end_is_found_again_where_its_neighbour_says(ropes):
     assert (short.provenance[60:, end] == Provenance.MISSING).all()
 
 
+def test_a_rope_lost_from_its_anchored_end_down_is_found_again_from_the_point_it_hangs_from():
+    truth, _ = make_swinging_ropes(n_frames=400, n_ropes=2, seed=3)
+    keep = np.array([1, 2, 3, 4, 6, 7, 8, 9])  # not the markers at the fixed points: each rope hangs 0.2 m below one
+    structure = RopeStructure((np.arange(4), np.arange(4, 8)), (np.full(3, 0.2), np.full(3, 0.2)))
+    positions = truth.positions[:, keep].copy()
+    positions[150:, :4] = np.nan  # rope 0 lost from frame 150, unseen for 20 frames, back far from where it was
+    points = {f: list(truth.positions[f, keep[:4]]) for f in range(170, 400)}
+    traces = LabeledTraces.from_positions(positions, truth.meta)
+    found, _ = add_unused(traces, cloud(truth.n_frames, points, truth.meta), structure)
+    recovered = found.provenance[170:, :4] == Provenance.RECOVERED_UNUSED
+    assert recovered.mean() > 0.9 and (found.provenance[150:170, :4] == Provenance.MISSING).all()
+    np.testing.assert_array_equal(found.positions[170:, :4][recovered], truth.positions[170:, keep[:4]][recovered])
+    # hanging from a marker (the fixed one, found throughout), the end is found beside it as before
+    with_top = truth.positions.copy()
+    with_top[150:, 1:5] = np.nan
+    found, _ = add_unused(LabeledTraces.from_positions(with_top, truth.meta), cloud(truth.n_frames, points, truth.meta),
+                          RopeStructure((np.arange(5), np.arange(5, 10)), (np.full(4, 0.2), np.full(4, 0.2))))
+    assert (found.provenance[170:, 1:5] == Provenance.RECOVERED_UNUSED).mean() > 0.9
+
+
 def _two_short_ropes(location: np.ndarray, rival_lost: bool):
     """Two two-marker ropes hanging 0.28 m apart, both ends lost from frame 10 (rope B's with ``rival_lost``),
     and an unused ``location (3,)`` in frames 10-59: (traces, unused, structure)."""

@@ -44,6 +44,10 @@ like a gap end; and gap ends no longer grow onto a location on another
 rope's lost trace's shell and off their own (dangling-ropes seeds 1-100,
 10 s: rope recall 0.815 -> 0.846, mean accuracy 99.984 -> 99.980 %;
 ribbon 0.862 -> 0.900; real ropes 0.975 -> 0.993, still 100 % right).
+A rope whose anchored end hangs from a fixed point (its samples on one
+sphere about a point above it: :class:`_HangingAnchors`) has that point for
+a neighbour found in every frame, so a rope lost from its end down is found
+again too.
 
 A fourth (:func:`switch_at_passes`) undoes a tracker's wrong turn where two
 markers passed close: a trace whose run ends where its marker is still in
@@ -274,7 +278,8 @@ def _on_shells(positions: np.ndarray, anchors: np.ndarray, frames: np.ndarray, p
 
 
 def _on_structure(positions: np.ndarray, locations: np.ndarray, location_frames: np.ndarray,
-                  reach: RopeReach, params: UnusedParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                  reach: RopeReach, params: UnusedParams,
+                  anchors: _HangingAnchors | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(frames, columns, indices into ``locations``): unused locations where a lost rope trace's segments hold.
 
     A rope trace lost for long has neither a gap end near its marker nor a
@@ -293,6 +298,9 @@ def _on_structure(positions: np.ndarray, locations: np.ndarray, location_frames:
     found rope marker (a pass or a split duplicate), and such locations
     follow each other, each within ``min_jump`` of the last, for at least
     ``min_structure_run`` frames. What follows grows from there like a gap end.
+    With ``anchors`` (``positions`` then holds their fixed points too), a
+    rope's top is found beside its fixed point whatever is lost below the
+    top of another rope lost whole (:meth:`_HangingAnchors.unplaced`).
     """
     empty = np.zeros(0, dtype=np.int64)
     pairs, rest = reach.segments
@@ -329,7 +337,12 @@ def _on_structure(positions: np.ndarray, locations: np.ndarray, location_frames:
     _, which, count = np.unique(sample, return_inverse=True, return_counts=True)
     alone = count[which.ravel()] == 1
     # nor within reach of a lost trace of another rope: a rope end that fits a neighbouring rope's lost end
+    # (but below the top of a rope lost whole nothing is placed yet, and its end, 1.1 m from the point the rope
+    # hangs from, would keep every top near it lost; a marker lower down does wait for that rope: dangling-ropes
+    # seed 6 over 60 s, a rope's third marker took the next rope's second for 900 frames)
     rival = _lost_on_other_ropes(present, rope_of, frame_index, column)
+    if anchors is not None:  # for a top beside its fixed point
+        rival &= ~(anchors.unplaced(present)[frame_index] & anchors.is_top[column][:, None])
     alone &= ~(rival & reach.within_reach(positions, frame_index, locations[index])).any(axis=1)
     # nor at a pass of a found rope marker, or its split duplicate (dangling-ropes seed 1)
     offset = np.where((rope_of >= 0)[None, :, None], positions[frame_index] - locations[index][:, None], np.nan)
@@ -339,6 +352,87 @@ def _on_structure(positions: np.ndarray, locations: np.ndarray, location_frames:
     alone &= ~(near_found <= params.min_pass_distance)
     frame_index, column, index = frame_index[alone], column[alone], index[alone]
     return _long_runs(frame_index, column, index, locations[index], params.min_jump, params.min_structure_run)
+
+
+# share of a rope's anchored end's samples within alpha of one sphere for it to hang from a fixed point
+# (the dangling-ropes and dropping-rope rigs' anchored ends: 1.000; the jump rope's hand-held end 0.93;
+# the real ropes' first markers 0.30-0.66)
+HANGING_SHARE = 0.98
+
+
+def _hanging_point(samples: np.ndarray, first_rest: float, alpha: float) -> tuple[np.ndarray, float] | None:
+    """(centre (3,), radius) of the fixed point an anchored rope end hangs from, or None if it does not.
+
+    ``samples (N, 3)`` are the end's found samples (NaN rows skipped). The
+    least-squares sphere through them (algebraic fit) is taken if at least
+    ``HANGING_SHARE`` of them lie within ``alpha`` of its radius, its centre
+    lies above them by half the radius or more (hanging along gravity, Y up),
+    the radius is at most twice the rope's first rest length (a bar, hook or
+    knot about a segment above the end) and the end moved (a still marker
+    lies on any sphere through it).
+    """
+    samples = samples[np.isfinite(samples).all(axis=1)]
+    if len(samples) < 100:
+        return None
+    system = np.column_stack([2.0 * samples, np.ones(len(samples))])
+    solution = np.linalg.lstsq(system, (samples ** 2).sum(axis=1), rcond=None)[0]
+    centre = solution[:3]
+    squared = solution[3] + centre @ centre
+    if squared <= 0:
+        return None
+    radius = float(np.sqrt(squared))
+    on_sphere = np.abs(norms(samples - centre) / radius - 1.0) <= alpha
+    above = centre[1] - np.median(samples[:, 1]) >= 0.5 * radius
+    moved = norms(samples - samples.mean(axis=0)).max() >= alpha * radius
+    if on_sphere.mean() >= HANGING_SHARE and above and moved and radius <= 2.0 * first_rest:
+        return centre, radius
+    return None
+
+
+class _HangingAnchors:
+    """The fixed points rope ends hang from, as rope markers found in every frame, for 3.4.4's structure seeds.
+
+    A rope lost from its anchored end down has no found marker to be found
+    again by (dangling-ropes seed 6 over 60 s: two whole ropes lost within
+    the first 10 s and unused for the remaining 50 while in view), and a
+    wholly lost rope is within reach of every location, so no other rope's
+    lost marker is found beside it either. Where the end hangs from a fixed
+    point (:func:`_hanging_point`), that point is the rope's marker 0 and
+    the sphere's radius its first rest length; a top is then found beside
+    it and the rope grows down from there (dangling-ropes seeds 1-100, 10 s:
+    rope recall 0.8724 -> 0.8743, every label the same; seeds 1-8 over 60 s:
+    0.542 -> 0.548, accuracy within 0.001 points).
+    """
+
+    def __init__(self, positions: np.ndarray, structure: RopeStructure, alpha: float):
+        n_markers = positions.shape[1]
+        ropes, lengths, centres = [], [], []
+        for rope, rest in zip(structure.ropes, structure.rest_lengths):
+            hanging = _hanging_point(positions[:, rope[0]], float(rest[0]), alpha) if len(rope) > 1 else None
+            if hanging is not None:
+                rope, rest = np.concatenate([[n_markers + len(centres)], rope]), np.concatenate([[hanging[1]], rest])
+                centres.append(hanging[0])
+            ropes.append(rope)
+            lengths.append(rest)
+        self.centres = np.array(centres, dtype=np.float64).reshape(-1, 3)
+        self.reach = RopeReach(RopeStructure(ropes=tuple(ropes), rest_lengths=tuple(lengths)),
+                               n_markers + len(centres), alpha)
+        self.is_top = np.zeros(n_markers + len(centres), dtype=bool)  # (M + A,): the markers beside a fixed point
+        self.is_top[[rope[1] for rope in self.reach.ropes if rope[0] >= n_markers]] = True
+
+    def unplaced(self, present: np.ndarray) -> np.ndarray:
+        """(F, M + A) bool: the markers below the top of a rope that hangs from a fixed point and is lost whole
+        in ``present (F, M + A)``: found again from the top down, they are no top's rival before."""
+        unplaced = np.zeros_like(present)
+        for rope in self.reach.ropes:
+            if rope[0] >= present.shape[1] - len(self.centres):  # hangs from a fixed point
+                unplaced[:, rope[2:]] = ~present[:, rope[1:]].any(axis=1)[:, None]
+        return unplaced
+
+    def extended(self, positions: np.ndarray) -> np.ndarray:
+        """(F, M + A, 3): ``positions (F, M, 3)`` with the A fixed points found in every frame."""
+        fixed = np.broadcast_to(self.centres, (len(positions), *self.centres.shape))
+        return np.concatenate([positions, fixed], axis=1)
 
 
 def add_unused(
@@ -397,14 +491,16 @@ def add_unused(
                                              pairs, limit, params)
         take(frames, columns, spare[index])
     present = provenance != Provenance.MISSING
+    anchors = _HangingAnchors(positions, structure, params.alpha) if from_structure else None
     frames, columns, references = _gap_ends(present)
     while True:
         _grow_from_ends(positions, provenance, present, available, unused, frames, columns, references, reach, params)
-        if not from_structure:
+        if anchors is None:
             break
         # lost traces found again where their found neighbours say, then grown like gap ends, until none is
         spare = np.nonzero(available)[0]
-        frames, columns, index = _on_structure(positions, unused.positions[spare], location_frames[spare], reach, params)
+        frames, columns, index = _on_structure(anchors.extended(positions), unused.positions[spare],
+                                               location_frames[spare], anchors.reach, params, anchors)
         if not len(frames):
             break
         take(frames, columns, spare[index])
