@@ -278,8 +278,7 @@ def _on_shells(positions: np.ndarray, anchors: np.ndarray, frames: np.ndarray, p
 
 
 def _on_structure(positions: np.ndarray, locations: np.ndarray, location_frames: np.ndarray,
-                  reach: RopeReach, params: UnusedParams,
-                  anchors: _HangingAnchors | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                  anchors: _HangingAnchors, params: UnusedParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(frames, columns, indices into ``locations``): unused locations where a lost rope trace's segments hold.
 
     A rope trace lost for long has neither a gap end near its marker nor a
@@ -298,14 +297,16 @@ def _on_structure(positions: np.ndarray, locations: np.ndarray, location_frames:
     found rope marker (a pass or a split duplicate), and such locations
     follow each other, each within ``min_jump`` of the last, for at least
     ``min_structure_run`` frames. What follows grows from there like a gap end.
-    With ``anchors`` (``positions`` then holds their fixed points too), a
-    rope's top is found beside its fixed point whatever is lost below the
-    top of another rope lost whole (:meth:`_HangingAnchors.unplaced`).
+    The fixed points ropes hang from (``anchors``) count as found rope
+    markers, and a rope's top is found beside its fixed point whatever is
+    lost below the top of another rope lost whole (:meth:`_HangingAnchors.unplaced`).
     """
     empty = np.zeros(0, dtype=np.int64)
+    reach = anchors.reach
     pairs, rest = reach.segments
     if params.min_structure_run == 0 or not len(locations) or not len(pairs):
         return empty, empty, empty
+    positions = anchors.extended(positions)
     present = ~np.isnan(positions[..., 0])
     asking = ~present & _beside_anchors(present, pairs)  # gap samples beside a found rope neighbour
     offered = np.nonzero(asking.any(axis=1)[location_frames])[0]
@@ -341,8 +342,7 @@ def _on_structure(positions: np.ndarray, locations: np.ndarray, location_frames:
     # hangs from, would keep every top near it lost; a marker lower down does wait for that rope: dangling-ropes
     # seed 6 over 60 s, a rope's third marker took the next rope's second for 900 frames)
     rival = _lost_on_other_ropes(present, rope_of, frame_index, column)
-    if anchors is not None:  # for a top beside its fixed point
-        rival &= ~(anchors.unplaced(present)[frame_index] & anchors.is_top[column][:, None])
+    rival &= ~(anchors.unplaced(present)[frame_index] & anchors.is_top[column][:, None])
     alone &= ~(rival & reach.within_reach(positions, frame_index, locations[index])).any(axis=1)
     # nor at a pass of a found rope marker, or its split duplicate (dangling-ropes seed 1)
     offset = np.where((rope_of >= 0)[None, :, None], positions[frame_index] - locations[index][:, None], np.nan)
@@ -405,7 +405,7 @@ class _HangingAnchors:
     """
 
     def __init__(self, positions: np.ndarray, structure: RopeStructure, alpha: float):
-        n_markers = positions.shape[1]
+        self.n_markers = n_markers = positions.shape[1]
         ropes, lengths, centres = [], [], []
         for rope, rest in zip(structure.ropes, structure.rest_lengths):
             hanging = _hanging_point(positions[:, rope[0]], float(rest[0]), alpha) if len(rope) > 1 else None
@@ -425,7 +425,7 @@ class _HangingAnchors:
         in ``present (F, M + A)``: found again from the top down, they are no top's rival before."""
         unplaced = np.zeros_like(present)
         for rope in self.reach.ropes:
-            if rope[0] >= present.shape[1] - len(self.centres):  # hangs from a fixed point
+            if rope[0] >= self.n_markers:  # hangs from a fixed point
                 unplaced[:, rope[2:]] = ~present[:, rope[1:]].any(axis=1)[:, None]
         return unplaced
 
@@ -499,8 +499,8 @@ def add_unused(
             break
         # lost traces found again where their found neighbours say, then grown like gap ends, until none is
         spare = np.nonzero(available)[0]
-        frames, columns, index = _on_structure(anchors.extended(positions), unused.positions[spare],
-                                               location_frames[spare], anchors.reach, params, anchors)
+        frames, columns, index = _on_structure(positions, unused.positions[spare], location_frames[spare], anchors,
+                                               params)
         if not len(frames):
             break
         take(frames, columns, spare[index])
