@@ -344,6 +344,20 @@ def test_a_lost_rope_end_is_found_again_where_its_found_neighbours_put_it():
         assert (source >= 0).all() and (frames.labels[source] == marker).all(), marker
 
 
+def test_every_consensus_labeling_finds_a_marker_lost_for_long_again_by_its_rope():
+    from nrusd.track.pipeline import label_ropes
+
+    # the labelings that go by velocity alone have lost a marker hidden for a second while the rope swings:
+    # from max_coast_frames into the gap eq. 3.10 steers them too, and the consensus keeps the marker
+    frames = _pendulum_rope({3: (140, 240), 4: (142, 240)})
+    for late, found_again in ((True, True), (False, False)):
+        tracked, _ = label_ropes(frames, TrackParams(bridge_when_lost=late))
+        column_of = score_labeling(tracked.source, frames.labels).marker_of_trace.argsort()
+        for marker in (3, 4):
+            source = tracked.source[245:, column_of[marker]]
+            assert ((source >= 0).all() and (frames.labels[source] == marker).all()) == found_again, (late, marker)
+
+
 def test_the_structural_estimate_steps_from_a_found_neighbour_along_found_markers_only():
     from nrusd.track.frame_loop import _structural_estimate
 
@@ -420,12 +434,12 @@ def test_a_rope_trace_long_in_a_gap_beside_missing_neighbours_does_not_take_the_
 
     # this recording with these artifacts loses three neighbouring markers near its end; one trace,
     # 6 frames into its gap, lies within reach of the next marker along, whose own trace is lost;
-    # in the tracker the anchor alone prevents it (without the bridged consensus labeling, which also
+    # in the tracker the anchor alone prevents it (without the labelings that bridge gaps, which also
     # would); repair then gives up the run it took, which stretches the rope
     frames = real_rope_capture(shared_data / "deform-rope" / "DLO1" / "eval" / "61.npz", 2)
     reports = {}
     for anchor in (TrackParams().anchor_after_frames, 10):
-        track = TrackParams(anchor_after_frames=anchor, consensus_bridge=False)
+        track = TrackParams(anchor_after_frames=anchor, consensus_bridge=False, bridge_when_lost=False)
         reports[anchor] = reconstruct_ropes(frames, RopeParams(track=track, gaps=GapParams(method="midpoint"))).report
     anchored, unanchored = reports[TrackParams().anchor_after_frames], reports[10]
     assert anchored["labeling_tracker"]["accuracy"] == 1.0 > unanchored["labeling_tracker"]["accuracy"]

@@ -127,17 +127,20 @@ def test_the_bridged_consensus_labeling_disputes_a_latch_onto_a_lost_marker():
     from nrusd.repair.gaps import GapParams
 
     # on this seed a trace of one rope loses its marker for good; the others' velocity-only labelings let
-    # a trace of the next rope take that marker when they pass close, and no segment stretches
+    # a trace of the next rope take that marker when they pass close, and no segment stretches; bridging
+    # in the first labeling disputes the latch, and so does bridging the others once they lost the marker
     scene = make_scene("dangling-ropes", seed=14, duration=10.0)
     track = TrackParams(stationary_seconds=scene.stationary_frames / scene.rate)
     chain, tracker = {}, {}
-    for bridge in (True, False):
-        params = RopeParams(track=dataclasses.replace(track, consensus_bridge=bridge), gaps=GapParams(method="midpoint"))
+    for first, when_lost in ((True, False), (False, False), (False, True)):
+        params = RopeParams(track=dataclasses.replace(track, consensus_bridge=first, bridge_when_lost=when_lost),
+                            gaps=GapParams(method="midpoint"))
         report = reconstruct_ropes(scene.frames, params).report
-        chain[bridge], tracker[bridge] = report["labeling"]["accuracy"], report["labeling_tracker"]["accuracy"]
-    assert tracker[True] >= 0.999 and tracker[False] < 0.99
+        chain[first, when_lost] = report["labeling"]["accuracy"]
+        tracker[first, when_lost] = report["labeling_tracker"]["accuracy"]
+    assert tracker[True, False] >= 0.999 and tracker[False, False] < 0.99 and tracker[False, True] >= 0.999
     # repair takes back part of the latch (the switches: 98.2 -> 99.3 %), not all of it
-    assert chain[True] >= 0.999 and chain[False] < chain[True]
+    assert chain[True, False] >= 0.999 and chain[False, False] < chain[True, False]
 
 
 def test_rope_traces_swapped_where_two_ropes_touch_are_exchanged_back():

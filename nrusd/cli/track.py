@@ -16,8 +16,9 @@ location share out their neighbourhoods instead). The rope
 structure is then inferred from the prefix and a second pass is steered by it
 (no match that stretches a rope, eq. 3.4; with --bridge-gaps, gaps bridged by
 the rope neighbours, eq. 3.10) -- by default three variants of it (orders 2 and
-3, both conflict rules; the first bridges gaps, --no-consensus-bridge: none),
-keeping only the samples they agree on (--no-consensus: one).
+3, both conflict rules; the first bridges gaps, --no-consensus-bridge: none;
+the others a marker lost beyond --max-coast-frames, --no-bridge-when-lost:
+never), keeping only the samples they agree on (--no-consensus: one).
 Locations no trace takes go to /Capture/Unused, those the consensus trackers
 contradicted each other on to /Capture/Disputed ('nrusd repair' holds them
 back, as 'nrusd rope' does). The traces get static nrusd:trace:rope,

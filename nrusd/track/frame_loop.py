@@ -544,7 +544,7 @@ def _structural_estimate(t, located, found, neighbours, beyond, chords, seen, al
 def track_frames(start, stop, positions, offsets, history, n_history, gap_length, n_temporary, residual, adaptive,
                  order_of, table, rules, n_traces, search_radius, radius_growth, max_coast_frames, anchor_after_frames,
                  fold_lookback, decay,
-                 pairs, limits, segments_of, anchors_needed, body_links, body_limits, enabled, emit, neighbours, beyond, chords, seen, alpha, beta,
+                 pairs, limits, segments_of, anchors_needed, body_links, body_limits, bridge_after, emit, neighbours, beyond, chords, seen, alpha, beta,
                  source, temporary_positions, is_temporary):
     """Label frames ``start..stop-1``, carrying the per-trace state (updated in place) from frame to frame.
 
@@ -565,7 +565,7 @@ def track_frames(start, stop, positions, offsets, history, n_history, gap_length
     ``anchors_needed (N,)`` the found neighbours a lost trace needs,
     ``body_links (K, 2)``/``body_limits (K, 2)`` the anchors of traces on no
     rope and their squared (low, high) lengths;
-    ``enabled (N,)`` marks the traces bridged through gaps by eq. 3.10,
+    ``bridge_after (N,)`` the frames into a gap from which eq. 3.10 steers each trace (-1 never),
     ``beyond (N, 2)`` the marker past each neighbour (:func:`_structural_estimate`).
     Writes ``source[i]`` and, with ``emit``, ``temporary_positions[i]`` and ``is_temporary[i]``.
     """
@@ -605,7 +605,7 @@ def track_frames(start, stop, positions, offsets, history, n_history, gap_length
             else:
                 current[t] = np.nan
         next_history = predicted.copy()
-        need = enabled & ~matched
+        need = (bridge_after >= 0) & (gap_length >= bridge_after) & ~matched
         retry = np.zeros(n_all, dtype=np.bool_)
         located = np.empty((0, 3))  # this frame's locations where found, the predictions elsewhere
         for t in range(n_all):

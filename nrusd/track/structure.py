@@ -245,12 +245,12 @@ class StructuralEstimate:
     def __init__(self, structure: RopeStructure, n_traces: int, alpha: float = 1.0, beta: float = 1.0,
                  *, emit_temporary: bool = False) -> None:
         self.emit_temporary = emit_temporary
-        self.enabled = np.zeros(n_traces, dtype=bool)
+        self.bridge_after = np.full(n_traces, -1, dtype=np.int64)  # gap frames before it steers; -1 never
         self.neighbours = np.full((n_traces, 2), -1, dtype=np.int64)
         self.beyond = np.full((n_traces, 2), -1, dtype=np.int64)
         self.chords = np.full((n_traces, 2), np.nan)
         for rope, rest in zip(structure.ropes, structure.rest_lengths):
-            self.enabled[rope] = True
+            self.bridge_after[rope] = 0
             for place, column in enumerate(rope):
                 for side, step in ((0, -1), (1, 1)):
                     if 0 <= place + step < len(rope):
@@ -261,16 +261,19 @@ class StructuralEstimate:
         self.alpha, self.beta = alpha, beta
         self.seen = np.full((n_traces, 3), np.nan)
 
-    def repeated(self, n_copies: int, copies_enabled: Sequence[bool] | None = None) -> StructuralEstimate:
+    def repeated(self, n_copies: int, after_frames: Sequence[int] | None = None) -> StructuralEstimate:
         """The same estimate (its chords, fresh sightings) over ``n_copies`` copies of the traces side by side.
 
-        ``copies_enabled (n_copies,)`` turns it off for some copies (on for all when None).
+        ``after_frames (n_copies,)``: per copy, the frames a trace is in a gap
+        before the estimate steers its search (0 from the gap's start, -1
+        never); 0 for all when None. ``bridge_after (M,)`` holds it per trace,
+        -1 for the traces on no rope.
         """
-        n_traces = len(self.enabled)
+        n_traces = len(self.bridge_after)
         copy = StructuralEstimate(RopeStructure(ropes=(), rest_lengths=()), n_copies * n_traces, self.alpha, self.beta,
                                   emit_temporary=self.emit_temporary)
-        on = np.ones(n_copies, dtype=bool) if copies_enabled is None else np.asarray(copies_enabled, dtype=bool)
-        copy.enabled = np.tile(self.enabled, n_copies) & np.repeat(on, n_traces)
+        after = np.zeros(n_copies, dtype=np.int64) if after_frames is None else np.asarray(after_frames, dtype=np.int64)
+        copy.bridge_after = np.where(np.tile(self.bridge_after >= 0, n_copies), np.repeat(after, n_traces), -1)
         shift = np.repeat(np.arange(n_copies) * n_traces, n_traces)[:, None]
         for name in ("neighbours", "beyond"):
             column = np.tile(getattr(self, name), (n_copies, 1))

@@ -25,9 +25,10 @@ dangling-ropes seed 12 98.8 -> 99.98 %); a trace in a gap for longer than
 the small gaps of 3.4.3 (``anchor_after_frames``) is found again only next to a found
 neighbour; and (``bridge_gaps``) a trace in a gap is searched for at eq.
 3.10's blend of its velocity and its rope neighbours (3.4.5 without
-temporary markers) -- by default only in the first of the consensus
-labelings (``consensus_bridge``), whose finds then contradict the others'
-latches.
+temporary markers) -- by default from the gap's start only in the first of
+the consensus labelings (``consensus_bridge``), whose finds then contradict
+the others' latches, and in the others once velocity alone has lost the
+marker (``bridge_when_lost``).
 A trace found again restarts its differences from that sample.
 """
 from __future__ import annotations
@@ -114,6 +115,14 @@ class TrackParams:
         default=True,  # dangling-ropes seeds 1-20: 16 -> 18 of 20 at >= 99.9 %, worst 97.24 -> 98.51 % (tools/bench_track.py)
         metadata={"help": "with consensus: the first labeling bridges gaps (eq. 3.10), so a lost marker it finds again "
                           "and another labeling gave to a wrong trace is disputed, not kept"})
+    bridge_when_lost: bool = field(
+        # dangling-ropes seeds 1-100 at 10 s: rope recall 0.874 -> 0.921, 94 -> 90 seeds >= 99.9 % (worst 99.636 ->
+        # 99.717 %); seeds 1-8 at 60 s: recall 0.548 -> 0.884, accuracy 99.899 % or better. From 5 frames: 82 seeds,
+        # from 30: 88
+        default=True,
+        metadata={"help": "with the rope structure: eq. 3.10 steers the search for a rope marker in a gap for longer "
+                          "than max_coast_frames in every labeling, not only those that bridge gaps (velocity alone "
+                          "has lost it by then)"})
     stretch_gate: float = field(
         default=0.15,  # eq. 3.4 alpha, [0.1, 0.15]: a rope does not stretch, so such a match is wrong
         metadata={"help": "eq. 3.4: refuse a match that stretches a rope segment beyond (1 + this) x rest; 0 = off"})
@@ -182,6 +191,12 @@ class TrackParams:
         other_rule = "conflicts" if self.assignment == "nearest" else "nearest"
         first = replace(self, bridge_gaps=self.bridge_gaps or self.consensus_bridge)
         return (first, replace(self, order=other_order), replace(self, assignment=other_rule))
+
+    def bridge_start(self) -> int:
+        """Frames into a gap from which eq. 3.10 steers a rope trace: 0 with ``bridge_gaps``, -1 never."""
+        if self.bridge_gaps:
+            return 0
+        return self.max_coast_frames if self.bridge_when_lost else -1
 
     def stationary_frame_count(self, rate: float, n_frames: int) -> int:
         """Frames in the stationary prefix at ``rate`` Hz, at least 1 and at most ``n_frames``."""
@@ -282,7 +297,7 @@ def track_from_prefix(
     segments: tuple[np.ndarray, np.ndarray] | None = None,
     anchor_both_sides: bool = False,
     body_links: tuple[np.ndarray, np.ndarray] | None = None,
-    bridged: Sequence[bool] | None = None,
+    bridge_starts: Sequence[int] | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> list[tuple[np.ndarray, np.ndarray | None, np.ndarray | None]]:
     """Label every frame after the prefix by forward-differencing prediction (second round, 3.4.1).
@@ -306,7 +321,7 @@ def track_from_prefix(
     initial_means : (M, 3) float64
         Prefix mean of every trace, metres (stands in for prefix gaps).
     temporary : StructuralEstimate, optional
-        Bridges its ``enabled`` traces through gaps by predicting
+        Bridges its rope traces through gaps by predicting
         ``F = alpha V + (1 - alpha) N`` (eq. 3.10), and outputs those
         locations as temporary markers if it says so (3.4.5).
     segments : ((S, 2) int, (S,) float), optional
@@ -322,8 +337,9 @@ def track_from_prefix(
         only where the distances to all its linked traces are within
         ``stretch_gate`` of the prefix's (both ways: a body does not
         stretch or shrink); without links it is not found again.
-    bridged : sequence of bool, optional
-        Per variant, whether ``temporary`` steers it (all of them when None).
+    bridge_starts : sequence of int, optional
+        Per variant, the frames into a gap from which ``temporary`` steers a
+        rope trace (:meth:`TrackParams.bridge_start`); 0 for all when None.
     progress : callable, optional
         Called with the number of frames done since the last call.
 
@@ -357,7 +373,7 @@ def track_from_prefix(
     n_history, gap_length, n_temporary = order_of.copy(), np.zeros(n_all, np.int64), np.zeros(n_all, np.int64)
     residual = np.zeros((max_order, n_all))  # running mean squared miss of each order (adaptive_order), m^2
     temporary = (temporary or StructuralEstimate(RopeStructure(ropes=(), rest_lengths=()), n_traces)).repeated(
-        n_variants, bridged)
+        n_variants, bridge_starts)
     pairs, limits = np.zeros((0, 2), dtype=np.int64), np.zeros(0)
     if segments is not None and len(segments[0]) and params.stretch_gate > 0:
         # squared limits, compared with squared lengths; the pairs repeat in every variant's block
@@ -385,7 +401,7 @@ def track_from_prefix(
                      residual, params.adaptive_order, order_of, table, rules, n_traces,
                      params.search_radius, params.search_radius * params.gap_radius_growth, params.max_coast_frames,
                      params.anchor_after_frames, params.fold_lookback,
-                     params.order_residual_decay, pairs, limits, segments_of, anchors_needed, links, link_limits, temporary.enabled, emit, temporary.neighbours,
+                     params.order_residual_decay, pairs, limits, segments_of, anchors_needed, links, link_limits, temporary.bridge_after, emit, temporary.neighbours,
                      temporary.beyond, temporary.chords, temporary.seen,
                      temporary.alpha, temporary.beta, source, temporary_positions, is_temporary)
         if progress is not None and stop - start == step:
@@ -581,11 +597,11 @@ def track_markers(
     if progress is not None:
         progress(n_prefix)
     variants = params.consensus_variants() if consensus else (params,)
-    bridged = [variant.bridge_gaps for variant in variants]
-    if structure is not None and any(bridged):
+    bridge_starts = [variant.bridge_start() for variant in variants]
+    if structure is not None and max(bridge_starts) >= 0:
         bridge = StructuralEstimate(structure, clusters.n_traces)
     runs = track_from_prefix(work, variants, clusters.source, clusters.means, temporary=bridge,
-                             segments=segments, bridged=bridged, progress=progress)
+                             segments=segments, bridge_starts=bridge_starts, progress=progress)
     source, disputed = runs[0][0], np.zeros(0, dtype=np.int64)
     if len(runs) > 1:
         source, disputed = agree_sources(np.stack([run[0] for run in runs]), work.n_points)
