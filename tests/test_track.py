@@ -372,7 +372,7 @@ def test_the_structural_estimate_steps_from_a_found_neighbour_along_found_marker
     def estimated(t: int, found: np.ndarray) -> np.ndarray:
         out = np.empty(3)
         _structural_estimate(t, located, found, estimate.neighbours, estimate.beyond, estimate.chords, seen,
-                             1.0, 1.0, out)
+                             np.full((5, 4), np.nan), 1.0, 1.0, out)
         return out
 
     def step(start: np.ndarray, way: np.ndarray) -> np.ndarray:
@@ -572,13 +572,69 @@ def test_a_lost_trace_dropped_for_want_of_anchors_anchors_no_one():
     point_of = np.array([-1, 0, 1])
     is_lost = np.array([False, True, True])
     anchors_needed = np.array([1, 2, 1])
-    no_links, no_limits = np.zeros((0, 2), np.int64), np.zeros((0, 2))
-    _drop_unanchored(point_of, is_lost, pairs, anchors_needed, np.zeros((2, 3)), no_links, no_limits)
+    no_links, no_limits, no_pivots = np.zeros((0, 2), np.int64), np.zeros((0, 2)), np.full((3, 4), np.nan)
+    _drop_unanchored(point_of, is_lost, pairs, anchors_needed, np.zeros((2, 3)), no_links, no_limits, no_pivots)
     assert point_of.tolist() == [-1, -1, -1]
     # found together next to a found neighbour, they anchor each other
     point_of = np.array([2, 0, 1])
-    _drop_unanchored(point_of, is_lost, pairs, anchors_needed, np.zeros((3, 3)), no_links, no_limits)
+    _drop_unanchored(point_of, is_lost, pairs, anchors_needed, np.zeros((3, 3)), no_links, no_limits, no_pivots)
     assert point_of.tolist() == [2, 0, 1]
+    # the end lost for long and found alone: the fixed point it hangs from anchors it
+    is_lost = np.array([True, False, False])
+    for pivots, kept in ((no_pivots, -1), (np.array([[0.0, 1.0, 0.0, 0.2]] + 2 * [[np.nan] * 4]), 0)):
+        point_of = np.array([0, -1, -1])
+        _drop_unanchored(point_of, is_lost, pairs, np.array([1, 1, 1]), np.zeros((1, 3)), no_links, no_limits, pivots)
+        assert point_of.tolist() == [kept, -1, -1]
+
+
+def test_a_rope_end_is_refused_off_the_sphere_about_its_fixed_point():
+    from nrusd.track.frame_loop import _drop_off_pivot
+
+    # end 0 hangs 0.2 m below (0, 1, 0); trace 1 has no fixed point and may go anywhere
+    pivots = np.array([[0.0, 1.0, 0.0, 0.2], [np.nan] * 4])
+    locations = np.array([[0.0, 0.8, 0.0], [0.0, 0.6, 0.0], [0.0, 0.78, 0.0]])
+    for end_at, kept in ((0, 0), (2, 2), (1, -1)):  # on it, within 0.15 of its radius, a segment off it
+        point_of = np.array([end_at, 1 if end_at != 1 else 0])
+        _drop_off_pivot(point_of, locations, pivots, 0.15)
+        assert point_of[0] == kept and point_of[1] >= 0
+
+
+def test_the_fixed_point_a_swinging_end_hangs_from_is_straight_above_where_it_rested():
+    from nrusd.rope.structure import hanging_point
+
+    rest, radius = np.array([0.3, 1.0, -0.2]), 0.2
+    pivot = rest + [0.0, radius, 0.0]
+    rng = np.random.default_rng(4)
+    angle = 0.6 * np.sin(np.linspace(0.0, 12.0, 400))  # rad: a swing in one plane, 0.11 m either way
+    arc = pivot + radius * np.stack([np.sin(angle), -np.cos(angle), np.zeros_like(angle)], axis=1)
+    samples = arc + rng.normal(0.0, 0.001, arc.shape)
+    centre, fitted = hanging_point(samples, 0.2, 0.15, min_swing=0.1, rest=rest)
+    assert np.linalg.norm(centre - pivot) < 0.005 and abs(fitted - radius) < 0.005
+    # straight above the rest, a short stretch of the swing fixes the point as well
+    centre, _ = hanging_point(samples[:120], 0.2, 0.15, min_swing=0.05, rest=rest)
+    assert np.linalg.norm(centre - pivot) < 0.01
+    # a short swing is not trusted, an end whose rest is not below the sphere's centre hangs from no fixed point,
+    # and one moved along a line is on no sphere
+    assert hanging_point(samples[:20].repeat(6, axis=0), 0.2, 0.15, min_swing=0.1, rest=rest) is None
+    assert hanging_point(samples, 0.2, 0.15, min_swing=0.1, rest=rest + [0.15, 0.0, 0.0]) is None
+    line = rest + np.linspace(0.0, 0.3, 400)[:, None] * np.array([1.0, 0.0, 0.0])
+    assert hanging_point(line, 0.2, 0.15, min_swing=0.1, rest=rest) is None
+
+
+def test_a_rope_lost_whole_while_it_swings_is_found_again_from_its_end_on_its_fixed_points_sphere():
+    from nrusd.track.pipeline import label_ropes
+
+    # every marker hides for a second, the end comes back first, its neighbours 0.2 s later, all far from
+    # where they were last seen: before, no lost marker had a found neighbour to be found beside, and the
+    # rope came back 35 frames late
+    hidden = {0: (300, 400)} | {marker: (300, 420) for marker in range(1, 5)}
+    frames = _pendulum_rope(hidden, seconds=8.0)
+    tracked, _ = label_ropes(frames, TrackParams())
+    scores = score_labeling(tracked.source, frames.labels)
+    assert scores.accuracy == 1.0
+    column_of = scores.marker_of_trace.argsort()
+    for marker in range(5):
+        assert (tracked.source[425:, column_of[marker]] >= 0).mean() >= 0.99, marker
 
 
 @pytest.mark.parametrize("seed", [1, 11, 22])

@@ -71,7 +71,7 @@ from nrusd.capture.model import CaptureMeta, LabeledTraces, Provenance, Unlabele
 from nrusd.errors import CaptureContentError, ParameterError, require
 from nrusd.repair.gaps import find_gaps
 from nrusd.repair.stretch import RopeReach, check_alpha
-from nrusd.rope.structure import RopeStructure
+from nrusd.rope.structure import RopeStructure, hanging_point
 from nrusd.vectors import norms
 
 
@@ -357,38 +357,6 @@ def _on_structure(positions: np.ndarray, locations: np.ndarray, location_frames:
 # share of a rope's anchored end's samples within alpha of one sphere for it to hang from a fixed point
 # (the dangling-ropes and dropping-rope rigs' anchored ends: 1.000; the jump rope's hand-held end 0.93;
 # the real ropes' first markers 0.30-0.66)
-HANGING_SHARE = 0.98
-
-
-def _hanging_point(samples: np.ndarray, first_rest: float, alpha: float) -> tuple[np.ndarray, float] | None:
-    """(centre (3,), radius) of the fixed point an anchored rope end hangs from, or None if it does not.
-
-    ``samples (N, 3)`` are the end's found samples (NaN rows skipped). The
-    least-squares sphere through them (algebraic fit) is taken if at least
-    ``HANGING_SHARE`` of them lie within ``alpha`` of its radius, its centre
-    lies above them by half the radius or more (hanging along gravity, Y up),
-    the radius is at most twice the rope's first rest length (a bar, hook or
-    knot about a segment above the end) and the end moved (a still marker
-    lies on any sphere through it).
-    """
-    samples = samples[np.isfinite(samples).all(axis=1)]
-    if len(samples) < 100:
-        return None
-    system = np.column_stack([2.0 * samples, np.ones(len(samples))])
-    solution = np.linalg.lstsq(system, (samples ** 2).sum(axis=1), rcond=None)[0]
-    centre = solution[:3]
-    squared = solution[3] + centre @ centre
-    if squared <= 0:
-        return None
-    radius = float(np.sqrt(squared))
-    on_sphere = np.abs(norms(samples - centre) / radius - 1.0) <= alpha
-    above = centre[1] - np.median(samples[:, 1]) >= 0.5 * radius
-    moved = norms(samples - samples.mean(axis=0)).max() >= alpha * radius
-    if on_sphere.mean() >= HANGING_SHARE and above and moved and radius <= 2.0 * first_rest:
-        return centre, radius
-    return None
-
-
 class _HangingAnchors:
     """The fixed points rope ends hang from, as rope markers found in every frame, for 3.4.4's structure seeds.
 
@@ -397,7 +365,7 @@ class _HangingAnchors:
     the first 10 s and unused for the remaining 50 while in view), and a
     wholly lost rope is within reach of every location, so no other rope's
     lost marker is found beside it either. Where the end hangs from a fixed
-    point (:func:`_hanging_point`), that point is the rope's marker 0 and
+    point (:func:`nrusd.rope.structure.hanging_point`), that point is the rope's marker 0 and
     the sphere's radius its first rest length; a top is then found beside
     it and the rope grows down from there (dangling-ropes seeds 1-100, 10 s:
     rope recall 0.8724 -> 0.8743, every label the same; seeds 1-8 over 60 s:
@@ -408,7 +376,7 @@ class _HangingAnchors:
         self.n_markers = n_markers = positions.shape[1]
         ropes, lengths, centres = [], [], []
         for rope, rest in zip(structure.ropes, structure.rest_lengths):
-            hanging = _hanging_point(positions[:, rope[0]], float(rest[0]), alpha) if len(rope) > 1 else None
+            hanging = hanging_point(positions[:, rope[0]], float(rest[0]), alpha) if len(rope) > 1 else None
             if hanging is not None:
                 rope, rest = np.concatenate([[n_markers + len(centres)], rope]), np.concatenate([[hanging[1]], rest])
                 centres.append(hanging[0])

@@ -60,6 +60,11 @@ class RopeStructure:
         """((S, 2) int64 trace-column pairs of consecutive markers, (S,) float64 rest lengths); read-only."""
         return self._segments
 
+    def first_segments(self) -> tuple[np.ndarray, np.ndarray]:
+        """((H,) int64 anchored-end columns of the ropes of two or more markers, (H,) float64 their first rest lengths)."""
+        longer = [(rope[0], rest[0]) for rope, rest in zip(self.ropes, self.rest_lengths) if len(rope) > 1]
+        return np.array([e for e, _ in longer], dtype=np.int64), np.array([r for _, r in longer], dtype=np.float64)
+
     @cached_property
     def _segments(self) -> tuple[np.ndarray, np.ndarray]:
         pairs = [np.stack([rope[:-1], rope[1:]], axis=1) for rope in self.ropes if len(rope) > 1]
@@ -80,6 +85,54 @@ class RopeStructure:
 
 # Per-trace arrays of a traces layer (``nrusd:trace:<name>``, see nrusd.usd.points): the rope index
 # and order along the rope as 'nrusd track' writes them, plus the rest length to the next marker.
+HANGING_SHARE = 0.98  # share of an end's samples on its sphere: dangling and dropping rigs 1.000, jump rope 0.931
+BELOW_PIVOT = 0.5  # radii a hanging end's samples lie below its fixed point (their median)
+
+
+def hanging_point(samples: np.ndarray, first_rest: float, alpha: float, min_swing: float | None = None,
+                  rest: np.ndarray | None = None) -> tuple[np.ndarray, float] | None:
+    """(centre (3,), radius) of the fixed point an anchored rope end hangs from, or None if it does not.
+
+    ``samples (N, 3)`` are the end's found samples (NaN rows skipped). The
+    least-squares sphere through them (algebraic fit) is taken if at least
+    :data:`HANGING_SHARE` of them lie within ``alpha`` of its radius, its
+    centre lies above them by half the radius or more (hanging along
+    gravity, Y up), the radius is at most twice the rope's first rest length
+    (a bar, hook or knot about a segment above the end) and the end swung
+    ``min_swing`` metres (``alpha`` radii when None) from its mean: a still
+    marker lies on any sphere through it, and a short arc on many. Given
+    where the end hung at rest (``rest (3,)``, the stationary prefix), the
+    centre is straight above it, as a free rope at rest hangs along gravity,
+    and only the radius is fitted: an end swinging in one plane leaves the
+    free sphere's centre undetermined across it (dangling-ropes seed 6: 0.13 m
+    off, radius 0.237 m for 0.2 after 9 wrong samples of 341).
+    """
+    samples = samples[np.isfinite(samples).all(axis=1)]
+    if len(samples) < 100:
+        return None
+    if rest is None:
+        system = np.column_stack([2.0 * samples, np.ones(len(samples))])
+        solution = np.linalg.lstsq(system, (samples ** 2).sum(axis=1), rcond=None)[0]
+        centre = solution[:3]
+        squared = solution[3] + centre @ centre
+    else:
+        # |x - rest|^2 = 2 r (y - rest_y) on the sphere of radius r about rest + (0, r, 0)
+        offsets = samples - np.asarray(rest)
+        rise = offsets[:, 1]
+        squared = (((offsets ** 2).sum(axis=1) @ rise) / (2.0 * rise @ rise)) ** 2 if rise @ rise > 0 else 0.0
+        centre = np.asarray(rest) + [0.0, np.sqrt(squared), 0.0]
+    if squared <= 0:
+        return None
+    radius = float(np.sqrt(squared))
+    on_sphere = np.abs(norms(samples - centre) / radius - 1.0) <= alpha
+    above = centre[1] - np.median(samples[:, 1]) >= BELOW_PIVOT * radius
+    swing = norms(samples - samples.mean(axis=0)).max()
+    if (on_sphere.mean() >= HANGING_SHARE and above and swing >= (alpha * radius if min_swing is None else min_swing)
+            and radius <= 2.0 * first_rest):
+        return centre, radius
+    return None
+
+
 PER_TRACE_ROPE = "rope"
 PER_TRACE_ORDER = "orderAlongRope"
 PER_TRACE_REST = "restLengthToNext"

@@ -21,6 +21,7 @@ from numba import njit, objmode
 from scipy.optimize import linear_sum_assignment
 
 from nrusd.repair.gaps import step_from_neighbour
+from nrusd.rope.structure import BELOW_PIVOT
 
 # assignment rules, as TrackParams.assignment names them (ASSIGNMENTS order)
 NEAREST, CONFLICTS, OPTIMAL = 0, 1, 2
@@ -409,12 +410,67 @@ def _backdate_exchange(i, a, b, source, positions, history, n_history, residual,
 
 
 @njit(cache=True)
-def _drop_unanchored(point_of, is_lost, pairs, anchors_needed, locations, body_links, body_limits):
+def _drop_off_pivot(point_of, locations, pivots, tolerance):
+    """Refuse, in place, a rope end's location off the sphere about the fixed point it hangs from.
+
+    ``pivots (N, 4)``: each trace's fixed point (centre, radius; NaN radius
+    for none, :func:`nrusd.rope.structure.hanging_point`). The end is a
+    segment from that point, so like a rope segment (eq. 3.4) it neither
+    stretches nor shrinks beyond ``tolerance`` of its radius; a run of a
+    rope's traces that slid one marker along it keeps every segment's length
+    but puts the end a segment off its sphere.
+    """
+    for t in range(len(point_of)):
+        radius = pivots[t, 3]
+        if point_of[t] < 0 or not np.isfinite(radius):
+            continue
+        distance = np.sqrt(_squared_distance(locations[point_of[t]], pivots[t, :3]))
+        if abs(distance - radius) > tolerance * radius:
+            point_of[t] = -1
+
+
+@njit(cache=True)
+def _find_lost_ends(point_of, locations, pivots, lost, tolerance, predicted, n_variants, n_traces):
+    """Find, in place, a lost rope end that hangs from a fixed point anywhere on its sphere.
+
+    A rope lost from its end down (``lost (N,)``: the end and its neighbour
+    in a gap beyond coasting) has no found marker to be found again beside,
+    and its prediction has stopped where it was last seen while the rope
+    swings on. Its end is on the sphere about its fixed point (``pivots (N,
+    4)``, within ``tolerance`` of the radius) and :data:`BELOW_PIVOT` radii
+    below it: the free location there nearest the prediction is taken, in
+    each of the ``n_variants`` labelings' blocks of ``n_traces``.
+    """
+    for v in range(n_variants):
+        taken = np.zeros(len(locations), dtype=np.bool_)
+        for t in range(v * n_traces, (v + 1) * n_traces):
+            if point_of[t] >= 0:
+                taken[point_of[t]] = True
+        for t in range(v * n_traces, (v + 1) * n_traces):
+            if not lost[t] or not np.isfinite(pivots[t, 3]):
+                continue
+            radius, best, nearest = pivots[t, 3], -1, np.inf
+            for p in range(len(locations)):
+                if taken[p] or locations[p, 1] > pivots[t, 1] - BELOW_PIVOT * radius:
+                    continue
+                distance = np.sqrt(_squared_distance(locations[p], pivots[t, :3]))
+                if abs(distance - radius) <= tolerance * radius:
+                    squared = _squared_distance(locations[p], predicted[t])
+                    if squared < nearest:
+                        best, nearest = p, squared
+            if best >= 0:
+                point_of[t], taken[best] = best, True
+
+
+@njit(cache=True)
+def _drop_unanchored(point_of, is_lost, pairs, anchors_needed, locations, body_links, body_limits, pivots):
     """A trace in a gap for long (``is_lost``) may only take a location next to found rope neighbours, in place.
 
     Its prediction has drifted, so a location near it is as likely another
     lost marker; found neighbours (checked by the stretch gate) anchor it,
-    at least one and ``anchors_needed (N,)`` of them. A trace on no rope is
+    at least one and ``anchors_needed (N,)`` of them; the fixed point a rope
+    end hangs from (``pivots (N, 4)``, checked by :func:`_drop_off_pivot`)
+    is one of them. A trace on no rope is
     anchored by its ``body_links (K, 2)`` whose squared lengths lie within
     ``body_limits (K, 2)`` (low, high). Beyond 3.4.3's small
     gaps (``TrackParams.anchor_after_frames``): on the real ropes a trace 6
@@ -429,7 +485,7 @@ def _drop_unanchored(point_of, is_lost, pairs, anchors_needed, locations, body_l
     dropped = True
     while dropped:  # a lost trace dropped here anchors no one: until none is dropped
         dropped = False
-        anchors = np.zeros(len(point_of), dtype=np.int64)
+        anchors = np.where(np.isfinite(pivots[:, 3]), 1, 0)
         for e in range(len(pairs)):
             a, b = pairs[e, 0], pairs[e, 1]
             if point_of[b] >= 0:
@@ -505,7 +561,7 @@ def _update_residuals(residual, candidates, current, matched, gap_length, n_hist
 
 
 @njit(cache=True)
-def _structural_estimate(t, located, found, neighbours, beyond, chords, seen, alpha, beta, out):
+def _structural_estimate(t, located, found, neighbours, beyond, chords, seen, pivots, alpha, beta, out):
     """The ``N`` of eq. 3.10 for trace ``t`` into ``out (3,)``: where its rope's shape puts it (eq. 3.5-3.8).
 
     Eq. 3.8 steps from a neighbour ``m_j`` known over the gap ("complete
@@ -522,7 +578,8 @@ def _structural_estimate(t, located, found, neighbours, beyond, chords, seen, al
     a rope's anchored end, a segment from a bar, hook or hand, keeps to its
     last sighting. Eq. 3.7's second direction runs between two found
     markers: from ``j`` across to the marker on ``i``'s other side or,
-    failing that, along the rope from the marker beyond ``j`` to ``j``.
+    failing that, along the rope from the marker beyond ``j`` to ``j``, or
+    from the fixed point a rope end ``j`` hangs from (``pivots (N, 4)``).
     NaN where unknown.
     """
     side = 0 if neighbours[t, 0] >= 0 and found[neighbours[t, 0]] else 1  # towards the anchored end first
@@ -536,6 +593,8 @@ def _structural_estimate(t, located, found, neighbours, beyond, chords, seen, al
         across[:] = located[other] - located[j]
     elif further >= 0 and found[further]:
         across[:] = located[j] - located[further]
+    elif side == 0 and further < 0 and np.isfinite(pivots[j, 3]):
+        across[:] = located[j] - pivots[j, :3]
     preliminary = seen[t] if neighbours[t, 0] < 0 else located[t]
     step_from_neighbour(located[j], preliminary, chords[t, side], across, True, alpha, beta, out)
 
@@ -544,7 +603,7 @@ def _structural_estimate(t, located, found, neighbours, beyond, chords, seen, al
 def track_frames(start, stop, positions, offsets, history, n_history, gap_length, n_temporary, residual, adaptive,
                  order_of, table, rules, n_traces, search_radius, radius_growth, max_coast_frames, anchor_after_frames,
                  fold_lookback, decay,
-                 pairs, limits, segments_of, anchors_needed, body_links, body_limits, bridge_after, emit, neighbours, beyond, chords, seen, alpha, beta,
+                 pairs, limits, segments_of, anchors_needed, body_links, body_limits, pivots, pivot_tolerance, bridge_after, emit, neighbours, beyond, chords, seen, alpha, beta,
                  source, temporary_positions, is_temporary):
     """Label frames ``start..stop-1``, carrying the per-trace state (updated in place) from frame to frame.
 
@@ -564,7 +623,8 @@ def track_frames(start, stop, positions, offsets, history, n_history, gap_length
     rope segments and their squared eq. 3.4 limits (E = 0: no gate),
     ``anchors_needed (N,)`` the found neighbours a lost trace needs,
     ``body_links (K, 2)``/``body_limits (K, 2)`` the anchors of traces on no
-    rope and their squared (low, high) lengths;
+    rope and their squared (low, high) lengths, ``pivots (N, 4)`` the fixed
+    points rope ends hang from (:func:`_drop_off_pivot`, within ``pivot_tolerance``);
     ``bridge_after (N,)`` the frames into a gap from which eq. 3.10 steers each trace (-1 never),
     ``beyond (N, 2)`` the marker past each neighbour (:func:`_structural_estimate`).
     Writes ``source[i]`` and, with ``emit``, ``temporary_positions[i]`` and ``is_temporary[i]``.
@@ -577,6 +637,7 @@ def track_frames(start, stop, positions, offsets, history, n_history, gap_length
     current = np.empty((n_all, 3))
     structural = np.empty(3)
     is_lost = np.empty(n_all, dtype=np.bool_)
+    ends_lost = np.zeros(n_all, dtype=np.bool_)
     no_one = np.zeros(n_all, dtype=np.bool_)
     gate = len(pairs) > 0
     for i in range(start, stop):
@@ -597,7 +658,8 @@ def track_frames(start, stop, positions, offsets, history, n_history, gap_length
                     _backdate_exchange(i, a, b, source, positions, history, n_history, residual, fold_lookback,
                                        search_radius)
                 _drop_stretched(point_of, locations, predicted, pairs, limits, False, no_one)
-                _drop_unanchored(point_of, is_lost, pairs, anchors_needed, locations, body_links, body_limits)
+                _drop_off_pivot(point_of, locations, pivots, pivot_tolerance)
+                _drop_unanchored(point_of, is_lost, pairs, anchors_needed, locations, body_links, body_limits, pivots)
         matched = point_of >= 0
         for t in range(n_all):
             if matched[t]:
@@ -619,7 +681,8 @@ def track_frames(start, stop, positions, offsets, history, n_history, gap_length
             if not len(located):
                 located = np.where(np.expand_dims(matched, 1), current, predicted)
             weight = 1.0 / n_temporary[t]
-            _structural_estimate(t, located, matched, neighbours, beyond, chords, seen, alpha, beta, structural)
+            _structural_estimate(t, located, matched, neighbours, beyond, chords, seen, pivots, alpha, beta,
+                                 structural)
             for k in range(3):
                 if np.isfinite(structural[k]):
                     next_history[t, k] = weight * predicted[t, k] + (1 - weight) * structural[k]
@@ -642,11 +705,25 @@ def track_frames(start, stop, positions, offsets, history, n_history, gap_length
                 found_by[chosen] = True
             if gate:
                 _drop_stretched(point_of, locations, next_history, pairs, limits, True, found_by)
-                _drop_unanchored(point_of, is_lost, pairs, anchors_needed, locations, body_links, body_limits)
+                _drop_off_pivot(point_of, locations, pivots, pivot_tolerance)
+                _drop_unanchored(point_of, is_lost, pairs, anchors_needed, locations, body_links, body_limits, pivots)
             for t in range(n_all):
                 if retry[t] and point_of[t] >= 0:
                     matched[t] = True
                     current[t] = locations[point_of[t]]
+        if hi > lo and gate:
+            # a rope lost from its end down: its end is found again on the sphere about its fixed point
+            for t in range(n_all):
+                down = neighbours[t, 1]
+                ends_lost[t] = (not matched[t] and neighbours[t, 0] < 0 and down >= 0 and not matched[down]
+                                and gap_length[t] > max_coast_frames and gap_length[down] > max_coast_frames)
+            if ends_lost.any():
+                _find_lost_ends(point_of, locations, pivots, ends_lost, pivot_tolerance, next_history, len(rules),
+                                n_traces)
+                for t in range(n_all):
+                    if ends_lost[t] and point_of[t] >= 0:
+                        matched[t] = True
+                        current[t] = locations[point_of[t]]
         if emit:
             for t in range(n_all):
                 if need[t] and not matched[t]:

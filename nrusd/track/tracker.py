@@ -28,7 +28,13 @@ neighbour; and (``bridge_gaps``) a trace in a gap is searched for at eq.
 temporary markers) -- by default from the gap's start only in the first of
 the consensus labelings (``consensus_bridge``), whose finds then contradict
 the others' latches, and in the others once velocity alone has lost the
-marker (``bridge_when_lost``).
+marker (``bridge_when_lost``). Once a rope's end has swung about the
+fixed point it hangs from (a bar or hook: its samples on one sphere about
+a point straight above where it hung at rest), that point is one more
+rope neighbour: the end is refused off its sphere (a rope whose traces
+slid one marker along it keeps every segment's length), is anchored by
+it, is found again anywhere on it when the rope is lost from its end
+down, and gives its neighbour eq. 3.7's second direction.
 A trace found again restarts its differences from that sample.
 """
 from __future__ import annotations
@@ -40,7 +46,7 @@ import numpy as np
 
 from nrusd.capture.model import LabeledTraces, Provenance, UnlabeledFrames
 from nrusd.errors import CaptureContentError, ParameterError, require
-from nrusd.rope.structure import RopeStructure
+from nrusd.rope.structure import RopeStructure, hanging_point
 from nrusd.track.clustering import PrefixClusters, cluster_stationary_prefix
 from nrusd.track.forward_difference import MAX_ORDER, weight_table
 from nrusd.track.frame_loop import track_frames
@@ -287,6 +293,28 @@ def _check_variants(variants: Sequence[TrackParams]) -> None:
             f"trackers run together may differ only in {' and '.join(VARIANT_FIELDS)}")
 
 
+PIVOT_REFIT_CHUNKS = 5  # a fit every 5 % of the take: 20 per rope end, each from at most PIVOT_SAMPLES
+PIVOT_SAMPLES = 1000
+PIVOT_SWING = 0.5  # first rest lengths an end swings before its sphere is trusted; dangling-ropes rig: within 4 s
+
+
+def _fit_pivots(pivots: np.ndarray, ends: np.ndarray, rests: np.ndarray, source: np.ndarray, positions: np.ndarray,
+                at_rest: np.ndarray, alpha: float) -> None:
+    """Refit, in place, the fixed point ``pivots (N, 4)`` of every rope end in ``ends`` (NaN where it fails).
+
+    From the end's found samples in motion so far (``source (F, N)`` into
+    ``positions``, the prefix left out), at most :data:`PIVOT_SAMPLES` of
+    them evenly spread, and where it hung in the prefix (``at_rest (N,
+    3)``). A short arc fits a sphere too tight (dangling-ropes seed 74, 2.4 s
+    in: radius 0.11 m for 0.2), so the fit is redone as the end swings on.
+    """
+    for end, rest in zip(ends, rests):
+        found = source[:, end][source[:, end] >= 0]
+        found = found[::max(1, len(found) // PIVOT_SAMPLES)]
+        hanging = hanging_point(positions[found], float(rest), alpha, min_swing=PIVOT_SWING * rest, rest=at_rest[end])
+        pivots[end] = np.nan if hanging is None else (*hanging[0], hanging[1])
+
+
 def track_from_prefix(
     frames: UnlabeledFrames,
     variants: Sequence[TrackParams],
@@ -298,6 +326,7 @@ def track_from_prefix(
     anchor_both_sides: bool = False,
     body_links: tuple[np.ndarray, np.ndarray] | None = None,
     bridge_starts: Sequence[int] | None = None,
+    hanging_ends: tuple[np.ndarray, np.ndarray] | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> list[tuple[np.ndarray, np.ndarray | None, np.ndarray | None]]:
     """Label every frame after the prefix by forward-differencing prediction (second round, 3.4.1).
@@ -340,6 +369,12 @@ def track_from_prefix(
     bridge_starts : sequence of int, optional
         Per variant, the frames into a gap from which ``temporary`` steers a
         rope trace (:meth:`TrackParams.bridge_start`); 0 for all when None.
+    hanging_ends : ((H,) int, (H,) float), optional
+        Rope end trace columns and their first segments' rest lengths, metres:
+        once an end has swung about a fixed point it hangs from
+        (:func:`_fit_pivots`, every :data:`PIVOT_REFIT_CHUNKS` hundredths
+        of the take), a location off that sphere is refused and the point
+        anchors the end (:func:`nrusd.track.frame_loop._drop_off_pivot`).
     progress : callable, optional
         Called with the number of frames done since the last call.
 
@@ -394,14 +429,22 @@ def track_from_prefix(
     n_links = np.bincount(links.ravel(), minlength=n_all)
     anchors_needed = np.where(n_segments > 0, anchors_needed, n_links)
     table = weight_table(max_order)
+    pivots = np.full((n_all, 4), np.nan)  # (centre, radius) of the fixed point each rope end hangs from
+    ends, end_rests = (np.zeros(0, dtype=np.int64), np.zeros(0)) if hanging_ends is None else hanging_ends
+    ends = np.concatenate([np.asarray(ends, dtype=np.int64) + v * n_traces for v in range(n_variants)])
+    end_rests = np.tile(end_rests, n_variants)
+    at_rest = np.tile(initial_means, (n_variants, 1))
     step = max(1, (n_frames - n_prefix) // 100)
-    for start in range(n_prefix, n_frames, step):
+    for chunk, start in enumerate(range(n_prefix, n_frames, step)):
         stop = min(start + step, n_frames)
+        if len(pairs) and chunk % PIVOT_REFIT_CHUNKS == PIVOT_REFIT_CHUNKS - 1:
+            _fit_pivots(pivots, ends, end_rests, source[n_prefix:start], frames.positions, at_rest, params.stretch_gate)
         track_frames(start, stop, frames.positions, frames.frame_offsets, history, n_history, gap_length, n_temporary,
                      residual, params.adaptive_order, order_of, table, rules, n_traces,
                      params.search_radius, params.search_radius * params.gap_radius_growth, params.max_coast_frames,
                      params.anchor_after_frames, params.fold_lookback,
-                     params.order_residual_decay, pairs, limits, segments_of, anchors_needed, links, link_limits, temporary.bridge_after, emit, temporary.neighbours,
+                     params.order_residual_decay, pairs, limits, segments_of, anchors_needed, links, link_limits,
+                     pivots, params.stretch_gate, temporary.bridge_after, emit, temporary.neighbours,
                      temporary.beyond, temporary.chords, temporary.seen,
                      temporary.alpha, temporary.beta, source, temporary_positions, is_temporary)
         if progress is not None and stop - start == step:
@@ -601,7 +644,9 @@ def track_markers(
     if structure is not None and max(bridge_starts) >= 0:
         bridge = StructuralEstimate(structure, clusters.n_traces)
     runs = track_from_prefix(work, variants, clusters.source, clusters.means, temporary=bridge,
-                             segments=segments, bridge_starts=bridge_starts, progress=progress)
+                             segments=segments, bridge_starts=bridge_starts,
+                             hanging_ends=None if structure is None else structure.first_segments(),
+                             progress=progress)
     source, disputed = runs[0][0], np.zeros(0, dtype=np.int64)
     if len(runs) > 1:
         source, disputed = agree_sources(np.stack([run[0] for run in runs]), work.n_points)
