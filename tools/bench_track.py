@@ -152,7 +152,10 @@ ADAPTIVE_VARIANTS = {"adaptive": {"consensus": False, "order": 3, "adaptive_orde
                      "adaptive+consensus": {"order": 3, "adaptive_order": True}}
 
 
-def bench_accuracy(duration: float, seeds: list[int], adaptive: bool) -> None:
+ACCURACY_SCENES = ("dangling-ropes", "jump-rope", "dropping-rope", "ribbon", "real")
+
+
+def bench_accuracy(duration: float, seeds: list[int], adaptive: bool, scenes: list[str]) -> None:
     from nrusd.capture.rigs import make_scene
 
     variants = ADAPTIVE_VARIANTS if adaptive else ACCURACY_VARIANTS
@@ -161,7 +164,7 @@ def bench_accuracy(duration: float, seeds: list[int], adaptive: bool) -> None:
           "stretched (truth not)  converged")
     stretched = {}  # (scene, labeling) -> segment-frames stretched where the truth is not, per seed
     recalls = {}  # (scene, labeling) -> rope recall per seed
-    for name in ("dangling-ropes", "jump-rope", "dropping-rope", "ribbon"):
+    for name in (scene for scene in ACCURACY_SCENES[:-1] if scene in scenes):
         for seed in seeds:
             scene = make_scene(name, seed=seed, duration=duration)
             rope_markers = np.nonzero(scene.rope_of_trace >= 0)[0]
@@ -179,7 +182,7 @@ def bench_accuracy(duration: float, seeds: list[int], adaptive: bool) -> None:
                 print(f"{name:15s} {seed:4d} {duration:4.0f}  {label:18s}  {tracker:11.5f}  {chain:9.5f}  {recall:11.4f}  "
                       f"{scores['swaps_left']:10d}  {scores['stretch']['stretched_where_truth_is_not']:21d}  "
                       f"{result.report['converged']}")
-    files = sorted((REPO.parent / "shared" / "data" / "deform-rope").glob("DLO*/eval/*.npz"))
+    files = sorted((REPO.parent / "shared" / "data" / "deform-rope").glob("DLO*/eval/*.npz")) if "real" in scenes else []
     for path in files:
         for seed in seeds:
             frames = real_rope_capture(path, seed)
@@ -257,10 +260,12 @@ def main() -> int:
     parser.add_argument("--duration", type=float, default=10.0, help="rigs scene length for --accuracy")
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3], help="rig and real-rope seeds for --accuracy")
     parser.add_argument("--adaptive", action="store_true", help="--accuracy with the adaptive order (up to 3)")
+    parser.add_argument("--scenes", nargs="+", choices=ACCURACY_SCENES, default=list(ACCURACY_SCENES),
+                        help="--accuracy on these rigs scenes ('real': the real ropes)")
     parser.add_argument("--failure", action="store_true", help="accuracy against acceleration")
     args = parser.parse_args()
     if args.accuracy:
-        bench_accuracy(args.duration, args.seeds, args.adaptive)
+        bench_accuracy(args.duration, args.seeds, args.adaptive, args.scenes)
     elif args.failure:
         bench_failure()
         bench_jump_rope_failure(args.seeds, args.duration)
