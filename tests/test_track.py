@@ -311,13 +311,18 @@ def test_actor_markers_come_out_as_their_own_traces_and_ropes_get_temporary_mark
 
 
 def _pendulum_rope(hidden: dict[int, tuple[int, int]], seconds: float = 4.0, n_markers: int = 5,
-                   spacing: float = 0.2) -> UnlabeledFrames:
-    """A straight rope swinging as a pendulum from 1 s on, labeled; ``hidden`` = {marker: (first, stop) frames}."""
+                   spacing: float = 0.2, bar_moved_at: float | None = None) -> UnlabeledFrames:
+    """A straight rope swinging as a pendulum from 1 s on, labeled; ``hidden`` = {marker: (first, stop) frames}.
+
+    With ``bar_moved_at`` (s) the point it hangs from slides 0.5 m along x over the next second.
+    """
     t = np.arange(int(seconds * RATE)) / RATE
     ramp = np.clip(t - 1.0, 0.0, 0.5) / 0.5
     theta = ramp * ramp * (3 - 2 * ramp) * 0.8 * np.sin(2 * np.pi * 0.6 * (t - 1.0))  # rad; the end peaks at 3 m/s
     along = np.stack([np.sin(theta), -np.cos(theta), np.zeros_like(t)], axis=-1)  # (F, 3)
-    positions = np.array([0.0, 2.0, 0.0]) + along[:, None, :] * spacing * np.arange(1, n_markers + 1)[:, None]
+    slide = np.zeros_like(t) if bar_moved_at is None else 0.5 * np.clip(t - bar_moved_at, 0.0, 1.0)
+    bar = np.array([0.0, 2.0, 0.0]) + slide[:, None] * np.array([1.0, 0.0, 0.0])  # (F, 3)
+    positions = bar[:, None, :] + along[:, None, :] * spacing * np.arange(1, n_markers + 1)[:, None]
     chunks, labels = [], []
     for i in range(len(t)):
         seen = [m for m in range(n_markers) if not hidden.get(m, (0, 0))[0] <= i < hidden.get(m, (0, 0))[1]]
@@ -595,8 +600,26 @@ def test_a_rope_end_is_refused_off_the_sphere_about_its_fixed_point():
     locations = np.array([[0.0, 0.8, 0.0], [0.0, 0.6, 0.0], [0.0, 0.78, 0.0]])
     for end_at, kept in ((0, 0), (2, 2), (1, -1)):  # on it, within 0.15 of its radius, a segment off it
         point_of = np.array([end_at, 1 if end_at != 1 else 0])
-        _drop_off_pivot(point_of, locations, pivots, 0.15)
+        _drop_off_pivot(point_of, locations, pivots, 0.15, np.zeros(2, dtype=np.int64), 10)
         assert point_of[0] == kept and point_of[1] >= 0
+    # refused in a row beyond patience, the point is given up and the location kept
+    refused, point_of = np.array([10, 0]), np.array([1, 0])
+    _drop_off_pivot(point_of, locations, pivots, 0.15, refused, 10)
+    assert point_of[0] == 1 and pivots[0, 3] == -np.inf
+
+
+def test_a_rope_end_whose_fixed_point_moves_is_kept_once_the_point_is_given_up():
+    from nrusd.track.pipeline import label_ropes
+
+    # the bar the rope hangs from slides away 5 s in: the end leaves the sphere fitted before and is refused;
+    # after max_coast_frames refusals in a row the point is given up and the end, still coasting, found again
+    # (before, it was lost for good)
+    frames = _pendulum_rope({}, seconds=12.0, bar_moved_at=5.0)
+    tracked, _ = label_ropes(frames, TrackParams())
+    scores = score_labeling(tracked.source, frames.labels)
+    assert scores.accuracy == 1.0
+    end = tracked.source[:, scores.marker_of_trace.argsort()[0]]
+    assert (end < 0).sum() <= TrackParams().max_coast_frames + 2 and (end[:500] >= 0).all()
 
 
 def test_the_fixed_point_a_swinging_end_hangs_from_is_straight_above_where_it_rested():

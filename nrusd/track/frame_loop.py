@@ -410,7 +410,7 @@ def _backdate_exchange(i, a, b, source, positions, history, n_history, residual,
 
 
 @njit(cache=True)
-def _drop_off_pivot(point_of, locations, pivots, tolerance):
+def _drop_off_pivot(point_of, locations, pivots, tolerance, refused, patience):
     """Refuse, in place, a rope end's location off the sphere about the fixed point it hangs from.
 
     ``pivots (N, 4)``: each trace's fixed point (centre, radius; NaN radius
@@ -418,14 +418,22 @@ def _drop_off_pivot(point_of, locations, pivots, tolerance):
     segment from that point, so like a rope segment (eq. 3.4) it neither
     stretches nor shrinks beyond ``tolerance`` of its radius; a run of a
     rope's traces that slid one marker along it keeps every segment's length
-    but puts the end a segment off its sphere.
+    but puts the end a segment off its sphere. ``refused (N,)`` counts each
+    end's refusals in a row: beyond ``patience`` the point no longer holds
+    (the bar was moved) and its radius becomes -inf, for good.
     """
     for t in range(len(point_of)):
         radius = pivots[t, 3]
         if point_of[t] < 0 or not np.isfinite(radius):
             continue
         distance = np.sqrt(_squared_distance(locations[point_of[t]], pivots[t, :3]))
-        if abs(distance - radius) > tolerance * radius:
+        if abs(distance - radius) <= tolerance * radius:
+            refused[t] = 0
+            continue
+        refused[t] += 1
+        if refused[t] > patience:
+            pivots[t, 3] = -np.inf
+        else:
             point_of[t] = -1
 
 
@@ -603,7 +611,7 @@ def _structural_estimate(t, located, found, neighbours, beyond, chords, seen, pi
 def track_frames(start, stop, positions, offsets, history, n_history, gap_length, n_temporary, residual, adaptive,
                  order_of, table, rules, n_traces, search_radius, radius_growth, max_coast_frames, anchor_after_frames,
                  fold_lookback, decay,
-                 pairs, limits, segments_of, anchors_needed, body_links, body_limits, pivots, pivot_tolerance, bridge_after, emit, neighbours, beyond, chords, seen, alpha, beta,
+                 pairs, limits, segments_of, anchors_needed, body_links, body_limits, pivots, pivot_tolerance, refused, bridge_after, emit, neighbours, beyond, chords, seen, alpha, beta,
                  source, temporary_positions, is_temporary):
     """Label frames ``start..stop-1``, carrying the per-trace state (updated in place) from frame to frame.
 
@@ -624,7 +632,8 @@ def track_frames(start, stop, positions, offsets, history, n_history, gap_length
     ``anchors_needed (N,)`` the found neighbours a lost trace needs,
     ``body_links (K, 2)``/``body_limits (K, 2)`` the anchors of traces on no
     rope and their squared (low, high) lengths, ``pivots (N, 4)`` the fixed
-    points rope ends hang from (:func:`_drop_off_pivot`, within ``pivot_tolerance``);
+    points rope ends hang from (:func:`_drop_off_pivot`, within ``pivot_tolerance``,
+    given up after ``max_coast_frames`` refusals in a row, counted in ``refused (N,)``);
     ``bridge_after (N,)`` the frames into a gap from which eq. 3.10 steers each trace (-1 never),
     ``beyond (N, 2)`` the marker past each neighbour (:func:`_structural_estimate`).
     Writes ``source[i]`` and, with ``emit``, ``temporary_positions[i]`` and ``is_temporary[i]``.
@@ -658,7 +667,7 @@ def track_frames(start, stop, positions, offsets, history, n_history, gap_length
                     _backdate_exchange(i, a, b, source, positions, history, n_history, residual, fold_lookback,
                                        search_radius)
                 _drop_stretched(point_of, locations, predicted, pairs, limits, False, no_one)
-                _drop_off_pivot(point_of, locations, pivots, pivot_tolerance)
+                _drop_off_pivot(point_of, locations, pivots, pivot_tolerance, refused, max_coast_frames)
                 _drop_unanchored(point_of, is_lost, pairs, anchors_needed, locations, body_links, body_limits, pivots)
         matched = point_of >= 0
         for t in range(n_all):
@@ -705,7 +714,7 @@ def track_frames(start, stop, positions, offsets, history, n_history, gap_length
                 found_by[chosen] = True
             if gate:
                 _drop_stretched(point_of, locations, next_history, pairs, limits, True, found_by)
-                _drop_off_pivot(point_of, locations, pivots, pivot_tolerance)
+                _drop_off_pivot(point_of, locations, pivots, pivot_tolerance, refused, max_coast_frames)
                 _drop_unanchored(point_of, is_lost, pairs, anchors_needed, locations, body_links, body_limits, pivots)
             for t in range(n_all):
                 if retry[t] and point_of[t] >= 0:

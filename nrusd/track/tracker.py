@@ -306,9 +306,12 @@ def _fit_pivots(pivots: np.ndarray, ends: np.ndarray, rests: np.ndarray, source:
     ``positions``, the prefix left out), at most :data:`PIVOT_SAMPLES` of
     them evenly spread, and where it hung in the prefix (``at_rest (N,
     3)``). A short arc fits a sphere too tight (dangling-ropes seed 74, 2.4 s
-    in: radius 0.11 m for 0.2), so the fit is redone as the end swings on.
+    in: radius 0.11 m for 0.2), so the fit is redone as the end swings on;
+    a point the tracker gave up (radius -inf) stays given up.
     """
     for end, rest in zip(ends, rests):
+        if pivots[end, 3] == -np.inf:  # given up (nrusd.track.frame_loop._drop_off_pivot)
+            continue
         found = source[:, end][source[:, end] >= 0]
         found = found[::max(1, len(found) // PIVOT_SAMPLES)]
         hanging = hanging_point(positions[found], float(rest), alpha, min_swing=PIVOT_SWING * rest, rest=at_rest[end])
@@ -430,6 +433,7 @@ def track_from_prefix(
     anchors_needed = np.where(n_segments > 0, anchors_needed, n_links)
     table = weight_table(max_order)
     pivots = np.full((n_all, 4), np.nan)  # (centre, radius) of the fixed point each rope end hangs from
+    refused = np.zeros(n_all, dtype=np.int64)  # each end's locations refused off that sphere in a row
     ends, end_rests = (np.zeros(0, dtype=np.int64), np.zeros(0)) if hanging_ends is None else hanging_ends
     ends = np.concatenate([np.asarray(ends, dtype=np.int64) + v * n_traces for v in range(n_variants)])
     end_rests = np.tile(end_rests, n_variants)
@@ -444,7 +448,7 @@ def track_from_prefix(
                      params.search_radius, params.search_radius * params.gap_radius_growth, params.max_coast_frames,
                      params.anchor_after_frames, params.fold_lookback,
                      params.order_residual_decay, pairs, limits, segments_of, anchors_needed, links, link_limits,
-                     pivots, params.stretch_gate, temporary.bridge_after, emit, temporary.neighbours,
+                     pivots, params.stretch_gate, refused, temporary.bridge_after, emit, temporary.neighbours,
                      temporary.beyond, temporary.chords, temporary.seen,
                      temporary.alpha, temporary.beta, source, temporary_positions, is_temporary)
         if progress is not None and stop - start == step:
