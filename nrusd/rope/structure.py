@@ -119,8 +119,9 @@ def hanging_point(samples: np.ndarray, first_rest: float, alpha: float, min_swin
         # |x - rest|^2 = 2 r (y - rest_y) on the sphere of radius r about rest + (0, r, 0)
         offsets = samples - np.asarray(rest)
         rise = offsets[:, 1]
-        squared = (((offsets ** 2).sum(axis=1) @ rise) / (2.0 * rise @ rise)) ** 2 if rise @ rise > 0 else 0.0
-        centre = np.asarray(rest) + [0.0, np.sqrt(squared), 0.0]
+        lift = ((offsets ** 2).sum(axis=1) @ rise) / (2.0 * rise @ rise) if rise @ rise > 0 else 0.0
+        squared = lift * abs(lift)  # <= 0: no point above the rest fits
+        centre = np.asarray(rest) + [0.0, lift, 0.0]
     if squared <= 0:
         return None
     radius = float(np.sqrt(squared))

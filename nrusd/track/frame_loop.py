@@ -438,6 +438,16 @@ def _drop_off_pivot(point_of, locations, pivots, tolerance, refused, patience):
 
 
 @njit(cache=True)
+def _taken_in_block(point_of, v, n_traces, n_locations):
+    """(n_locations,) bool: the frame's locations taken by labeling ``v``'s block of ``n_traces`` in ``point_of``."""
+    taken = np.zeros(n_locations, dtype=np.bool_)
+    for t in range(v * n_traces, (v + 1) * n_traces):
+        if point_of[t] >= 0:
+            taken[point_of[t]] = True
+    return taken
+
+
+@njit(cache=True)
 def _find_lost_ends(point_of, locations, pivots, lost, tolerance, predicted, n_variants, n_traces):
     """Find, in place, a lost rope end that hangs from a fixed point anywhere on its sphere.
 
@@ -450,10 +460,7 @@ def _find_lost_ends(point_of, locations, pivots, lost, tolerance, predicted, n_v
     each of the ``n_variants`` labelings' blocks of ``n_traces``.
     """
     for v in range(n_variants):
-        taken = np.zeros(len(locations), dtype=np.bool_)
-        for t in range(v * n_traces, (v + 1) * n_traces):
-            if point_of[t] >= 0:
-                taken[point_of[t]] = True
+        taken = _taken_in_block(point_of, v, n_traces, len(locations))
         for t in range(v * n_traces, (v + 1) * n_traces):
             if not lost[t] or not np.isfinite(pivots[t, 3]):
                 continue
@@ -705,10 +712,7 @@ def track_frames(start, stop, positions, offsets, history, n_history, gap_length
                 wanted = np.nonzero(retry[block])[0] + v * n_traces
                 if not len(wanted):
                     continue
-                taken = np.zeros(hi - lo, dtype=np.bool_)
-                for t in range(v * n_traces, (v + 1) * n_traces):
-                    if matched[t]:
-                        taken[point_of[t]] = True
+                taken = _taken_in_block(point_of, v, n_traces, hi - lo)
                 chosen, at = _match_one(rules[v], locations, next_history, radius, wanted, taken)
                 point_of[chosen] = at
                 found_by[chosen] = True
