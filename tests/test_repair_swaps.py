@@ -151,6 +151,25 @@ def test_a_tip_that_carried_on_with_the_other_ropes_lost_tip_hands_that_run_back
     np.testing.assert_array_equal(repaired.positions[:start], tracked.positions[:start])
 
 
+def test_a_tip_run_that_fits_two_lost_tips_goes_to_the_one_it_carries_on_from():
+    # a third rope hangs between the two with its tip blown aside and lost earlier: rope 1's tip, carried on by
+    # rope 0's tip trace, fits its segment as well, but lies far from where that tip was last seen
+    truth, structure, closest = crossing_ropes()
+    between = np.zeros((N_FRAMES, 3, 3))
+    between[:, :2] = [[0.075, 0.0, 0.087], [0.075, -0.2, 0.087]]
+    between[:, 2] = between[:, 1] + 0.2 * np.array([0.0, -0.6, 0.8])
+    exact = np.concatenate([truth.positions[:, :3], between, truth.positions[:, 3:]], axis=1)
+    structure = RopeStructure.from_positions([np.arange(3), np.arange(3, 6), np.arange(6, 9)], exact[0])
+    positions = exact.copy()
+    positions[40:, 5] = np.nan  # the middle rope's tip is lost first ...
+    positions[50:, 8] = np.nan  # ... then rope 1's, and rope 0's tip carries on with rope 1's
+    positions[closest + 1:, 2] = exact[closest + 1:, 8]
+    repaired, report = repair_swaps(LabeledTraces.from_positions(positions, truth.meta), structure)
+    assert report.n_swaps == 1 and report.swaps[0, 1:].tolist() == [2, 8]
+    np.testing.assert_array_equal(repaired.positions[closest + 1:, 8], exact[closest + 1:, 8])
+    assert np.isnan(repaired.positions[40:, 5]).all()  # the middle rope's lost tip got nothing
+
+
 def test_a_run_that_stretches_only_across_a_gap_goes_to_the_lost_trace_it_fits():
     # two 3-marker ropes hanging 0.4 m apart; from frame 50 rope 0's tip trace holds rope 1's tip, whose
     # own trace is lost, and rope 0's middle is missing: no segment is there to stretch, the span is

@@ -29,7 +29,10 @@ rope end whose segment or span starts to stretch while the end of another
 rope is lost may hand its run to that trace (the lost partner), if the run
 fits the lost trace's segment there and leaves fewer segments stretched
 over the ``n_after`` frames from it; the run moves back to where moving it
-would stretch more than leaving it. A rope end that took the end of
+would stretch more than leaving it; where several lost ends fit, the
+run goes to the one it carries on from, the least distance per frame
+from that trace's last sample (dangling-ropes seed 66: 99.987 -> 100 %,
+seeds 1-100 otherwise the same). A rope end that took the end of
 another rope whose trace was lost passes every other test
 (dangling-ropes seeds 26 and 28: 98.70 and 98.73 % -> 100 %). Where a rope
 folds, a marker inside the rope can likewise carry on with its own rope's
@@ -219,6 +222,15 @@ def _exchange_start(positions: np.ndarray, pairs: np.ndarray, rest: np.ndarray, 
     return int(blocked[-1]) + 1 if len(blocked) else 0
 
 
+def _jump_into(positions: np.ndarray, partner: int, x: int, first: int) -> float:
+    """Distance per frame from ``partner``'s last sample before ``first`` to ``x``'s sample at ``first``, m
+    (inf if ``partner`` has none): how well ``x``'s run from ``first`` would carry on ``partner``'s trace."""
+    seen = np.nonzero(~np.isnan(positions[:first, partner, 0]))[0]
+    if not len(seen):
+        return np.inf
+    return float(np.linalg.norm(positions[first, x] - positions[seen[-1], partner]) / (first - seen[-1]))
+
+
 def _crossing_frame(positions: np.ndarray, a: int, b: int, first: int, detected: int) -> int:
     """The frame after ``a`` and ``b`` came closest within ``first..detected``: where their labels most likely crossed."""
     distance = norms(positions[first : detected + 1, a] - positions[first : detected + 1, b])
@@ -354,6 +366,7 @@ class _CaseRepair:
         lost = self.columns[np.isnan(sample[self.columns, 0]) & self.is_end[self.columns] & ~found_soon[self.columns]]
         if not self.is_end[x]:
             lost = lost[self.rope_of[lost] == self.rope_of[x]]
+        fitting = []  # (jump, first, partner) of every lost end the run fits
         for partner in lost.tolist():
             neighbours = [int(n) for s in self.incident[partner] if not self.is_span[s] for n in self.pairs[s] if n != partner]
             if x in neighbours or np.isnan(sample[neighbours, 0]).any():
@@ -367,10 +380,15 @@ class _CaseRepair:
                                                       self.params.n_after, pair, pair[::-1]):
                 continue
             first = _exchange_start(self.positions, self.pairs, self.rest, alpha, frame, x, partner)
-            stop = _exchange_stop(self.positions, self.pairs, self.rest, alpha, frame, pair, pair[::-1])
-            self.exchange(slice(first, stop), x, partner)
-            return first, x, partner
-        return None
+            fitting.append((_jump_into(self.positions, partner, x, first), first, partner))
+        if not fitting:
+            return None
+        # where the ends of several ropes meet, several lost ends fit: the run is the one it carries on from
+        _, first, partner = min(fitting)
+        pair = np.array([x, partner])
+        stop = _exchange_stop(self.positions, self.pairs, self.rest, alpha, frame, pair, pair[::-1])
+        self.exchange(slice(first, stop), x, partner)
+        return first, x, partner
 
     def run(self) -> list[tuple[int, int, int]]:
         swaps: list[tuple[int, int, int]] = []
