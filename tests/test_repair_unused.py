@@ -226,6 +226,19 @@ def test_a_lost_rope_end_is_found_again_where_its_neighbour_says(ropes):
     assert (short.provenance[60:, end] == Provenance.MISSING).all()
 
 
+def test_the_repair_rounds_go_on_to_find_a_lost_end_by_its_neighbour_when_the_first_changes_nothing(ropes):
+    # the first round finds lost traces by gap ends alone; that it changes nothing settles nothing
+    from nrusd.track.pipeline import repair_ropes
+
+    truth, structure = ropes
+    end = 4
+    traces, points = _hidden_then_back_elsewhere(truth, end, slice(60, 80), 80)
+    repaired = repair_ropes(traces, cloud(truth.n_frames, points, truth.meta), structure)
+    assert repaired.rounds >= 2 and repaired.report["per_round"][0]["recovered_unused"] == 0
+    np.testing.assert_array_equal(repaired.traces.positions[80:, end], truth.positions[80:, end])
+    assert (repaired.traces.provenance[80:, end] == Provenance.RECOVERED_UNUSED).all()
+
+
 def test_a_rope_lost_from_its_anchored_end_down_is_found_again_from_the_point_it_hangs_from():
     truth, _ = make_swinging_ropes(n_frames=400, n_ropes=2, seed=3)
     keep = np.array([1, 2, 3, 4, 6, 7, 8, 9])  # not the markers at the fixed points: each rope hangs 0.2 m below one
@@ -752,3 +765,33 @@ def test_runs_break_at_gaps_and_jumps_and_a_runs_second_sample_goes_by_its_first
     expected = [0] * 8 + [1] * 4 + [2] + [3] * 3 + [-1] + [4] * 3
     assert [len(set(runs[np.array(expected) == k])) for k in range(5)] == [1] * 5  # each stretch one run
     assert len(set(runs[present[:, 0]])) == 5 and (runs[~present[:, 0]] == -1).all()  # and all different
+
+
+def test_a_gap_end_of_a_fast_marker_takes_the_location_its_velocity_predicts_beyond_max_distance(ropes):
+    # the rope end moves 35-38 mm a frame through frames 148-157, more than eq. 3.9's 3 cm from its last
+    # sample; its constant-velocity prediction misses by under 2 mm (a fast rope: the jump rope rig turns at
+    # 10-20 cm a frame)
+    truth, structure = ropes
+    positions = truth.positions.copy()
+    positions[148:158, 4] = np.nan
+    traces = LabeledTraces.from_positions(positions, truth.meta)
+    assert (np.linalg.norm(np.diff(truth.positions[147:159, 4], axis=0), axis=1) > UnusedParams().max_distance).all()
+    points = {f: [truth.positions[f, 4]] for f in range(148, 158)}
+    points[148].append(truth.positions[147, 4] + [0.0, 0.0, 0.02])  # a ghost nearer the last sample, off its way
+    filled, remaining = add_unused(traces, cloud(truth.n_frames, points, truth.meta), structure)
+    np.testing.assert_array_equal(filled.positions[148:158, 4], truth.positions[148:158, 4])
+    assert remaining.n_points == 1
+
+
+def test_structure_runs_link_steps_that_keep_their_velocity():
+    from nrusd.repair.unused import _long_runs
+
+    frames = np.arange(30)
+    location = np.zeros((30, 3))
+    location[:, 0] = 0.1 * frames  # 10 cm a frame, steady: a run however far each step goes
+    location[20:, 0] += 0.05  # a 5 cm jump off that way at frame 20 breaks it
+    column, index = np.zeros(30, dtype=np.int64), np.arange(30)
+    kept_frames, _, _ = _long_runs(frames, column, index, location, max_step=0.04, min_run=15)
+    np.testing.assert_array_equal(kept_frames, np.arange(20))
+    turning = np.array([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0], [0.1, 0.1, 0.0]])  # two 10 cm steps at a right angle
+    assert not len(_long_runs(frames[:3], column[:3], index[:3], turning, 0.04, 2)[0])

@@ -5,7 +5,8 @@ worked on from its ends, where a sample exists in the neighbouring previous
 or next frame: the unused location nearest that sample (eq. 3.9) fills the
 gap frame if it is within ``max_distance``, lies within ``max_prediction_error``
 of where the trace's own velocity over its last two samples carries it (eq.
-3.1, s = 2), and puts no rope segment of the trace over the stretch limit
+3.1, s = 2; with a velocity to go by, that alone: a fast rope moves farther
+than ``max_distance`` a frame, jump rope rig 10-20 cm), and puts no rope segment of the trace over the stretch limit
 (eq. 3.4) -- nor itself out of reach of the nearest rope mates present on
 either side, the limits of the segments between summed
 (:class:`~nrusd.repair.stretch.RopeReach`): with a neighbour missing, a
@@ -25,6 +26,14 @@ Where the velocity is known, an end also takes only the location it predicts
 best: nearest to the neighbouring sample alone, a gap end took the other
 rope's marker crossing 1.2 cm from its own for 23 frames (dangling-ropes seed
 23, 99.862 -> 99.975 %; seeds 1-40 otherwise unchanged or better).
+
+Fast markers: with a velocity to go by, the prediction gate alone bounds
+a gap end's candidates, and the runs that seed a trace found again (below)
+link a step that keeps the velocity of the step before or after it, not
+only one shorter than the bound (rigs, 10 s, with repair's second round
+now always run: jump rope seeds 1-3 rope recall 0.420 -> 0.467, ribbon
+seeds 1-5 0.949 -> 0.995, dangling ropes seeds 1-100 0.9227 -> 0.9238 and
+88 -> 89 seeds at >= 99.9 %, real ropes unchanged at 100 %).
 
 A second extension starts inside gaps: given the previous round's fill
 (3.4.3), an unused location that sits on the fill of a marker between two
@@ -224,14 +233,19 @@ def _along_fill(positions: np.ndarray, estimate: np.ndarray, locations: np.ndarr
 def _long_runs(frame_index: np.ndarray, column: np.ndarray, index: np.ndarray, location: np.ndarray, max_step: float,
                min_run: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The samples ``(frame_index, column)`` taking ``location (N, 3)`` (``index`` into the unused data) that
-    follow each other in consecutive frames of one column, each within ``max_step`` of the last, for at
-    least ``min_run`` frames; (frames, columns, indices), by column and frame."""
+    follow each other in consecutive frames of one column, each step within ``max_step`` long or of the
+    step before or after it (a fast marker's steady motion), for at least ``min_run`` frames; (frames,
+    columns, indices), by column and frame."""
     if not len(column):
         return frame_index, column, index
     order = np.lexsort((frame_index, column))
     frame_index, column, index, location = frame_index[order], column[order], index[order], location[order]
-    linked = ((column[1:] == column[:-1]) & (frame_index[1:] == frame_index[:-1] + 1)
-              & (norms(location[1:] - location[:-1]) <= max_step))
+    follows = (column[1:] == column[:-1]) & (frame_index[1:] == frame_index[:-1] + 1)
+    # a step is also linked where it keeps the velocity of the step before or after it (a fast rope moves
+    # more than max_step a frame): eq. 3.1 with s = 2 run forwards or backwards
+    change = np.where(follows[1:] & follows[:-1], norms(location[2:] - 2.0 * location[1:-1] + location[:-2]), np.inf)
+    kept = np.minimum(np.concatenate([[np.inf], change]), np.concatenate([change, [np.inf]]))
+    linked = follows & ((norms(location[1:] - location[:-1]) <= max_step) | (kept <= max_step))
     run = np.cumsum(np.concatenate([[True], ~linked])) - 1
     long_enough = np.bincount(run)[run] >= min_run
     return frame_index[long_enough], column[long_enough], index[long_enough]
@@ -296,7 +310,8 @@ def _on_structure(positions: np.ndarray, locations: np.ndarray, location_frames:
     (:meth:`~nrusd.repair.stretch.RopeReach.within_reach`) and not beside a
     found rope marker (a pass or a split duplicate), and such locations
     follow each other, each within ``min_jump`` of the last, for at least
-    ``min_structure_run`` frames. What follows grows from there like a gap end.
+    ``min_structure_run`` frames (or each keeping the velocity of the step
+    before or after it, :func:`_long_runs`). What follows grows from there like a gap end.
     The fixed points ropes hang from (``anchors``) count as found rope
     markers, and a rope's top is found beside its fixed point whatever is
     lost below the top of another rope lost whole (:meth:`_HangingAnchors.unplaced`).
@@ -499,8 +514,10 @@ def _grow_from_ends(positions: np.ndarray, provenance: np.ndarray, present: np.n
         keep = available[point]
         slot, point = slot[keep], point[keep]
         distance = norms(unused.positions[point] - positions[references[slot], columns[slot]])
-        near = distance <= params.max_distance
         error = _prediction_error(positions, frames[slot], columns[slot], references[slot], unused.positions[point])
+        near = distance <= params.max_distance
+        if np.isfinite(params.max_prediction_error):  # a fast marker moves farther a frame: its velocity says where
+            near |= error <= params.max_prediction_error
         near &= ~(error > params.max_prediction_error)  # no velocity to go by: the candidate passes
         slot, point, distance, error = slot[near], point[near], distance[near], error[near]
         # an end with a velocity to go by takes no candidate but the one it predicts best (with the gate on)

@@ -397,7 +397,8 @@ def repair_ropes(
     jumps to the unused data, unused data added back (3.4.4; from the second
     round on, lost traces are also found again by their rope neighbours),
     gaps filled (3.4.3), then :func:`check_ropes`. It stops when every rope
-    converges, when a round changes nothing, or after ``params.max_rounds``;
+    converges, when a round after the first changes nothing (the first does
+    not look for lost traces by their rope neighbours), or after ``params.max_rounds``;
     each new round starts from the measured and recovered samples again.
     Where it would stop, the runs that still stretch a rope are given up to
     the unused data (:func:`~nrusd.repair.unused.give_up_stretching_runs`), as
@@ -450,7 +451,8 @@ def repair_ropes(
         kept = traces
         traces = fill_gaps(traces, structure, params.gaps)
         checks = check_ropes(traces, unused.merged(held_back), structure, params)
-        unchanged = (swap_report.n_swaps == 0 and n_folded == 0 and n_bridged == 0 and added == 0
+        # the first round finds no lost trace by its rope neighbours: nothing changing there settles nothing
+        unchanged = (rounds > 1 and swap_report.n_swaps == 0 and n_folded == 0 and n_bridged == 0 and added == 0
                      and not any(switched_traces.values())
                      and np.array_equal(before, kept.provenance))
         stopping = all(row["converged"] for row in checks) or unchanged or rounds == params.max_rounds
