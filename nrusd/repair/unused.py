@@ -5,8 +5,9 @@ worked on from its ends, where a sample exists in the neighbouring previous
 or next frame: the unused location nearest that sample (eq. 3.9) fills the
 gap frame if it is within ``max_distance``, lies within ``max_prediction_error``
 of where the trace's own velocity over its last two samples carries it (eq.
-3.1, s = 2; with a velocity to go by, that alone: a fast rope moves farther
-than ``max_distance`` a frame, jump rope rig 10-20 cm), and puts no rope segment of the trace over the stretch limit
+3.1, s = 2; with a velocity, ``max_distance`` is measured from that
+prediction too: a fast rope moves farther a frame, jump rope rig 10-20
+cm), and puts no rope segment of the trace over the stretch limit
 (eq. 3.4) -- nor itself out of reach of the nearest rope mates present on
 either side, the limits of the segments between summed
 (:class:`~nrusd.repair.stretch.RopeReach`): with a neighbour missing, a
@@ -27,8 +28,8 @@ best: nearest to the neighbouring sample alone, a gap end took the other
 rope's marker crossing 1.2 cm from its own for 23 frames (dangling-ropes seed
 23, 99.862 -> 99.975 %; seeds 1-40 otherwise unchanged or better).
 
-Fast markers: with a velocity to go by, the prediction gate alone bounds
-a gap end's candidates, and the runs that seed a trace found again (below)
+Fast markers: with a velocity to go by, a gap end's candidates are
+bounded about its prediction, not its last sample, and the runs that seed a trace found again (below)
 link a step that keeps the velocity of the step before or after it, not
 only one shorter than the bound (rigs, 10 s, with repair's second round
 now always run: jump rope seeds 1-3 rope recall 0.420 -> 0.467, ribbon
@@ -89,7 +90,7 @@ class UnusedParams:
     """Parameters of adding unused data (3.4.4)."""
 
     alpha: float = field(default=0.12, metadata={"help": "stretch tolerance of eq. 3.4 for an added location"})  # eq. 3.4, [0.1, 0.15]
-    max_distance: float = field(default=0.03, metadata={"help": "metres: farthest an unused location may be from the trace's sample in the neighbouring frame"})  # eq. 3.9 takes the nearest; bounded so a far ghost is not taken
+    max_distance: float = field(default=0.03, metadata={"help": "metres: farthest an unused location may be from where the trace is expected in a gap frame (its constant-velocity prediction, without one its sample in the neighbouring frame)"})  # eq. 3.9 takes the nearest; bounded so a far ghost is not taken
     max_prediction_error: float = field(default=0.015, metadata={"help": "metres: farthest an unused location may be from the trace's constant-velocity prediction (eq. 3.1, s = 2); inf turns the gate off"})  # an acceleration of 150 m/s^2 at 100 Hz; below the tightest real marker spacing (2.2 cm, DLO1)
     max_rounds: int = field(default=10000, metadata={"help": "most passes over the gap ends"})  # 3.4.4 "until no more unused data is added"
     max_fill_error: float = field(default=0.02, metadata={"help": "metres: inside a gap, farthest an unused location may be from the previous round's fill to be found again there; 0 turns it off"})  # the midpoint fill's mean error on long rope gaps is about 2 cm (tools/bench_gapfill.py)
@@ -515,9 +516,11 @@ def _grow_from_ends(positions: np.ndarray, provenance: np.ndarray, present: np.n
         slot, point = slot[keep], point[keep]
         distance = norms(unused.positions[point] - positions[references[slot], columns[slot]])
         error = _prediction_error(positions, frames[slot], columns[slot], references[slot], unused.positions[point])
-        near = distance <= params.max_distance
-        if np.isfinite(params.max_prediction_error):  # a fast marker moves farther a frame: its velocity says where
-            near |= error <= params.max_prediction_error
+        # eq. 3.9's distance from where the trace is expected: where its velocity carries it if it has one (a
+        # fast marker moves farther than max_distance a frame), else (and with the gate off, as the seed has
+        # it) its sample in the neighbouring frame
+        by_velocity = ~np.isnan(error) & np.isfinite(params.max_prediction_error)
+        near = np.where(by_velocity, error, distance) <= params.max_distance
         near &= ~(error > params.max_prediction_error)  # no velocity to go by: the candidate passes
         slot, point, distance, error = slot[near], point[near], distance[near], error[near]
         # an end with a velocity to go by takes no candidate but the one it predicts best (with the gate on)
