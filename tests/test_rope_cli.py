@@ -35,8 +35,11 @@ def test_rope_writes_traces_unused_and_curves_that_pass_check(tmp_path, run_cli)
     rope_of, order = per_trace["rope"], per_trace["orderAlongRope"]
     columns = np.lexsort((order, rope_of))
     np.testing.assert_allclose(points, traces.positions[:, columns], atol=1e-5)
-    # every rope converged, and rest lengths are left for a later 'nrusd repair' to measure
-    assert (per_trace["ropeConverged"][rope_of >= 0] == 1).all() and "restLengthToNext" not in per_trace
+    # every rope converged, and the rest lengths the chain worked with are stored (0 at the ropes' ends):
+    # the rig's 0.15 m spacing, raised to the chords in motion
+    assert (per_trace["ropeConverged"][rope_of >= 0] == 1).all()
+    rest = per_trace["restLengthToNext"][columns].reshape(len(ropes), 4)
+    assert (rest[:, -1] == 0).all() and np.all((rest[:, :-1] >= 0.15 - 1e-3) & (rest[:, :-1] < 0.15 * 1.05))
     widths = np.asarray(UsdGeom.BasisCurves(stage.GetPrimAtPath(ROPES_PATH)).GetWidthsAttr().Get(0))
     np.testing.assert_allclose(widths, 0.02)  # --rope-width, on every vertex
     assert widths.shape == (12,)

@@ -100,7 +100,7 @@ def write_rope_reconstruction(path: Path, input_path: Path, reconstruction, prov
 
     traces, structure = reconstruction.traces, reconstruction.structure
     points, counts = rope_curves(traces, structure)
-    per_trace = structure_to_per_trace(structure, traces.n_markers, rest_lengths=False)
+    per_trace = structure_to_per_trace(structure, traces.n_markers)
     per_trace["ropeConverged"] = np.array([reconstruction.converged[r] if r >= 0 else False
                                            for r in per_trace[PER_TRACE_ROPE]], dtype=np.int32)
     return write_rope_layer(path, points, counts, np.full(len(counts), rope_width), provenance, meta=traces.meta,

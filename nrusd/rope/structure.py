@@ -139,23 +139,20 @@ PER_TRACE_ORDER = "orderAlongRope"
 PER_TRACE_REST = "restLengthToNext"
 
 
-def structure_to_per_trace(structure: RopeStructure, n_markers: int, *,
-                           rest_lengths: bool = True) -> dict[str, np.ndarray]:
+def structure_to_per_trace(structure: RopeStructure, n_markers: int) -> dict[str, np.ndarray]:
     """(M,) arrays ``rope`` (-1 off the ropes), ``orderAlongRope`` (-1 off) and ``restLengthToNext`` (m, 0 at a rope's end).
 
-    With ``rest_lengths=False`` the last is left out (as 'nrusd track' and
-    'nrusd rope' write it), so a reader of the layer takes the median segment
-    lengths of the traces instead (:func:`structure_from_per_trace`).
+    Every stage writes the rest lengths it worked with, so a reader of the
+    layer (:func:`structure_from_per_trace`) checks stretch against those and
+    not against the median chords of the traces (a jump rope's middle segment
+    curves: its median chord is 0.20 m of 0.25).
     """
     order = np.full(n_markers, -1, dtype=np.int64)
     rest = np.zeros(n_markers, dtype=np.float64)
     for rope, lengths in zip(structure.ropes, structure.rest_lengths, strict=True):
         order[rope] = np.arange(len(rope))
         rest[rope[:-1]] = lengths
-    per_trace = {PER_TRACE_ROPE: structure.rope_of_trace(n_markers), PER_TRACE_ORDER: order}
-    if rest_lengths:
-        per_trace[PER_TRACE_REST] = rest
-    return per_trace
+    return {PER_TRACE_ROPE: structure.rope_of_trace(n_markers), PER_TRACE_ORDER: order, PER_TRACE_REST: rest}
 
 
 def structure_from_per_trace(per_trace: dict[str, np.ndarray], positions: np.ndarray | None = None) -> RopeStructure:
