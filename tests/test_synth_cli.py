@@ -132,3 +132,17 @@ def test_write_scene_is_all_or_nothing(tmp_path):
     assert list(tmp_path.iterdir()) == []
     written = write_scene(scene, tmp_path, LayerProvenance(tool="test"))
     assert [path.name for path in written] == [MARKERS_FILE, TRUTH_FILE, CURVES_FILE]
+
+
+def test_synth_of_a_scene_with_an_actor_prints_the_rope_region_to_select(tmp_path, run_cli):
+    code, stdout, stderr = run_cli("synth", "jump-rope", "--seed", 1, "--duration", 2.0, "-o", tmp_path / "jump")
+    assert code == 0, stderr
+    line = next(line for line in stdout.splitlines() if "--rope-region" in line)
+    assert "32 of the markers are not on a rope" in line
+    region = np.array([float(v) for v in line.split("--rope-region")[1].split()])
+    truth = read_traces(open_stage(tmp_path / "jump" / TRUTH_FILE), TRACES_PATH)
+    rope_of = read_per_trace(open_stage(tmp_path / "jump" / TRUTH_FILE), TRACES_PATH)["rope"]
+    inside = np.all((truth.positions[0] >= region[:3]) & (truth.positions[0] <= region[3:]), axis=1)
+    np.testing.assert_array_equal(inside, rope_of >= 0)  # the rope's markers at rest, and no actor marker
+    code, stdout, _ = run_cli("synth", "dangling-ropes", "--seed", 1, "--duration", 2.0, "-o", tmp_path / "dangling")
+    assert code == 0 and "--rope-region" not in stdout  # ropes alone: nothing to select

@@ -82,8 +82,9 @@ def _list_scenes() -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    from nrusd.capture.rigs import make_scene
+    from nrusd.capture.rigs import RopeScene, make_scene
     from nrusd.errors import ParameterError
+    from nrusd.eval.track_scenes import rig_rope_selection
     from nrusd.usd import LayerProvenance
     from nrusd.usd.truth import write_scene
 
@@ -123,4 +124,10 @@ def run(args: argparse.Namespace) -> int:
           f"{n_duplicates} split duplicates, {n_ghosts} ghost points")
     for path in written:
         print(f"nrusd synth: wrote {path}")
+    selection = rig_rope_selection(scene) if isinstance(scene, RopeScene) else None
+    if selection is not None:  # an actor or a wand: 'nrusd track' and 'nrusd rope' need the rope markers selected
+        n_other = int((scene.rope_of_trace < 0).sum())
+        region = " ".join(f"{value:.3f}" for value in selection.region)
+        print(f"nrusd synth: {n_other} of the markers are not on a rope; select the rope in 'nrusd track' or "
+              f"'nrusd rope' with --rope-region {region}")
     return 0
