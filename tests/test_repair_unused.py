@@ -795,3 +795,52 @@ def test_structure_runs_link_steps_that_keep_their_velocity():
     np.testing.assert_array_equal(kept_frames, np.arange(20))
     turning = np.array([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0], [0.1, 0.1, 0.0]])  # two 10 cm steps at a right angle
     assert not len(_long_runs(frames[:3], column[:3], index[:3], turning, 0.04, 2)[0])
+
+
+def _carried_ropes():
+    """:func:`make_swinging_ropes` carried along a 0.3 m sway: (truth, structure over markers 1-4 and 6-9).
+
+    Markers 0 and 5, where the ropes hang from, are a hand's markers (on no rope): the ropes' ends keep
+    0.2 m from them, but lie on no fixed sphere."""
+    truth, _ = make_swinging_ropes(n_frames=400, n_ropes=2, seed=3)
+    t = np.arange(truth.n_frames) / truth.rate
+    sway = np.stack([0.3 * np.sin(1.3 * t), 0.05 * np.sin(0.7 * t), 0.2 * np.sin(0.9 * t)], axis=1)
+    carried = truth.replace(positions=truth.positions + sway[:, None])
+    structure = RopeStructure((np.arange(1, 5), np.arange(6, 10)), (np.full(3, 0.2), np.full(3, 0.2)))
+    return carried, structure
+
+
+def test_a_held_rope_end_lost_with_its_rope_is_found_again_beside_the_marker_holding_it():
+    from nrusd.rope.structure import hanging_point
+
+    truth, structure = _carried_ropes()
+    assert hanging_point(truth.positions[:, 1], 0.2, 0.12) is None  # no fixed point to hang from
+    positions = truth.positions.copy()
+    positions[150:, 1:5] = np.nan  # rope 0 lost whole from frame 150, unseen for 20 frames, back far from there
+    points = {f: list(truth.positions[f, 1:5]) for f in range(170, 400)}
+    unused = cloud(truth.n_frames, points, truth.meta)
+    found, _ = add_unused(LabeledTraces.from_positions(positions, truth.meta), unused, structure)
+    recovered = found.provenance[170:, 1:5] == Provenance.RECOVERED_UNUSED
+    assert recovered.mean() > 0.9 and (found.provenance[150:170, 1:5] == Provenance.MISSING).all()
+    np.testing.assert_array_equal(found.positions[170:, 1:5][recovered], truth.positions[170:, 1:5][recovered])
+    # the hand tracked apart (an actor's traces) holds it just as well; with no hand nothing holds it
+    apart = LabeledTraces.from_positions(positions[:, 1:], truth.meta)
+    shifted = RopeStructure((np.arange(4), np.arange(5, 9)), structure.rest_lengths)
+    found, _ = add_unused(apart, unused, shifted, holders=truth.positions[:, [0]])
+    assert (found.provenance[170:, :4] == Provenance.RECOVERED_UNUSED).mean() > 0.9
+    alone, _ = add_unused(apart, unused, shifted)
+    assert (alone.provenance[170:, :4] == Provenance.RECOVERED_UNUSED).mean() < 0.1
+
+
+def test_a_held_point_is_the_marker_the_end_keeps_its_distance_to_from_the_grip_on():
+    from nrusd.rope.structure import held_point
+
+    truth, _ = _carried_ropes()
+    end = truth.positions[:, 1].copy()
+    end[:100] = [1.0, 1.0, 1.0]  # on a hook until frame 100, then in the hand
+    holders = truth.positions[:, [6, 0, 8]]  # the other rope's markers and the hand
+    path, radius = held_point(end, holders, 0.2, 0.12)
+    assert abs(radius - 0.2) < 0.01
+    assert np.isnan(path[:100]).all()
+    np.testing.assert_array_equal(path[100:], truth.positions[100:, 0])
+    assert held_point(end, truth.positions[:, [6, 8]], 0.2, 0.12) is None  # no marker keeps its distance

@@ -81,7 +81,7 @@ from nrusd.capture.model import CaptureMeta, LabeledTraces, Provenance, Unlabele
 from nrusd.errors import CaptureContentError, ParameterError, require
 from nrusd.repair.gaps import find_gaps
 from nrusd.repair.stretch import RopeReach, check_alpha
-from nrusd.rope.structure import RopeStructure, hanging_point
+from nrusd.rope.structure import RopeStructure, hanging_point, held_point
 from nrusd.vectors import norms
 
 
@@ -325,6 +325,7 @@ def _on_structure(positions: np.ndarray, locations: np.ndarray, location_frames:
     positions = anchors.extended(positions)
     present = ~np.isnan(positions[..., 0])
     asking = ~present & _beside_anchors(present, pairs)  # gap samples beside a found rope neighbour
+    asking[:, anchors.n_markers:] = False  # an anchor is where it is, or unseen
     offered = np.nonzero(asking.any(axis=1)[location_frames])[0]
     if not len(offered):
         return empty, empty, empty
@@ -335,7 +336,7 @@ def _on_structure(positions: np.ndarray, locations: np.ndarray, location_frames:
     crowded = np.zeros_like(asking)  # every candidate slot taken: no place to pick a marker from
     for s, (a, b) in enumerate(pairs):
         for own, other in ((a, b), (b, a)):
-            frame_index = np.nonzero(~present[:, own] & present[:, other])[0]
+            frame_index = np.nonzero(asking[:, own] & present[:, other])[0]
             _, nearby = tree.query(np.column_stack([positions[frame_index, other], frame_index * separation]),
                                    k=STRUCTURE_CANDIDATES, distance_upper_bound=high[s])
             crowded[frame_index[nearby[:, -1] < len(offered)], own] = True
@@ -374,7 +375,7 @@ def _on_structure(positions: np.ndarray, locations: np.ndarray, location_frames:
 # (the dangling-ropes and dropping-rope rigs' anchored ends: 1.000; the jump rope's hand-held end 0.93;
 # the real ropes' first markers 0.30-0.66)
 class _HangingAnchors:
-    """The fixed points rope ends hang from, as rope markers found in every frame, for 3.4.4's structure seeds.
+    """The points rope ends hang from or are held by, as rope markers, for 3.4.4's structure seeds.
 
     A rope lost from its anchored end down has no found marker to be found
     again by (dangling-ropes seed 6 over 60 s: two whole ropes lost within
@@ -385,38 +386,60 @@ class _HangingAnchors:
     the sphere's radius its first rest length; a top is then found beside
     it and the rope grows down from there (dangling-ropes seeds 1-100, 10 s:
     rope recall 0.8724 -> 0.8743, every label the same; seeds 1-8 over 60 s:
-    0.542 -> 0.548, accuracy within 0.001 points).
+    0.542 -> 0.548, accuracy within 0.001 points). A rope end held by a
+    marker on no rope (``holders``: a hand, a wand's tip;
+    :func:`nrusd.rope.structure.held_point`) has that marker beside it
+    likewise, wherever it is seen from the grip on (jump rope rig seeds 1-3,
+    10 s: rope recall 0.467 -> 0.69, every label right).
     """
 
-    def __init__(self, positions: np.ndarray, structure: RopeStructure, alpha: float):
+    def __init__(self, positions: np.ndarray, structure: RopeStructure, alpha: float,
+                 holders: np.ndarray | None = None):
         self.n_markers = n_markers = positions.shape[1]
-        ropes, lengths, centres = [], [], []
+        ropes, lengths, paths = [], [], []  # paths (F, 3) of the anchors, columns n_markers + k
         for rope, rest in zip(structure.ropes, structure.rest_lengths):
-            hanging = hanging_point(positions[:, rope[0]], float(rest[0]), alpha) if len(rope) > 1 else None
-            if hanging is not None:
-                rope, rest = np.concatenate([[n_markers + len(centres)], rope]), np.concatenate([[hanging[1]], rest])
-                centres.append(hanging[0])
+            if len(rope) > 1:
+                hanging = hanging_point(positions[:, rope[0]], float(rest[0]), alpha)
+                if hanging is not None:
+                    paths.append(np.broadcast_to(hanging[0], positions.shape[::2]))
+                    rope, rest = np.concatenate([[n_markers + len(paths) - 1], rope]), np.concatenate([[hanging[1]], rest])
+                elif holders is not None and holders.shape[1]:
+                    rope, rest = self._held_ends(positions, rope, rest, holders, alpha, paths)
             ropes.append(rope)
             lengths.append(rest)
-        self.centres = np.array(centres, dtype=np.float64).reshape(-1, 3)
-        self.reach = RopeReach(RopeStructure(ropes=tuple(ropes), rest_lengths=tuple(lengths)),
-                               n_markers + len(centres), alpha)
-        self.is_top = np.zeros(n_markers + len(centres), dtype=bool)  # (M + A,): the markers beside a fixed point
+        self.paths = np.stack(paths, axis=1) if paths else np.zeros((len(positions), 0, 3))
+        n_all = n_markers + len(paths)
+        self.reach = RopeReach(RopeStructure(ropes=tuple(ropes), rest_lengths=tuple(lengths)), n_all, alpha)
+        self.is_top = np.zeros(n_all, dtype=bool)  # (M + A,): the markers beside a fixed or holding point
         self.is_top[[rope[1] for rope in self.reach.ropes if rope[0] >= n_markers]] = True
 
+    def _held_ends(self, positions: np.ndarray, rope: np.ndarray, rest: np.ndarray, holders: np.ndarray, alpha: float,
+                   paths: list) -> tuple[np.ndarray, np.ndarray]:
+        """``rope``/``rest`` with the markers holding its ends added before and after it (their paths to ``paths``)."""
+        for at_start in (True, False):
+            end, first_rest = (rope[0], rest[0]) if at_start else (rope[-1], rest[-1])
+            held = held_point(positions[:, end], holders, float(first_rest), alpha)
+            if held is None:
+                continue
+            paths.append(held[0])
+            column, radius = [self.n_markers + len(paths) - 1], [held[1]]
+            rope = np.concatenate([column, rope] if at_start else [rope, column])
+            rest = np.concatenate([radius, rest] if at_start else [rest, radius])
+        return rope, rest
+
     def unplaced(self, present: np.ndarray) -> np.ndarray:
-        """(F, M + A) bool: the markers below the top of a rope that hangs from a fixed point and is lost whole
-        in ``present (F, M + A)``: found again from the top down, they are no top's rival before."""
+        """(F, M + A) bool: the markers below the top of a rope that hangs from (or is held by) a point and is lost
+        whole in ``present (F, M + A)``: found again from the top down, they are no top's rival before."""
         unplaced = np.zeros_like(present)
         for rope in self.reach.ropes:
-            if rope[0] >= self.n_markers:  # hangs from a fixed point
-                unplaced[:, rope[2:]] = ~present[:, rope[1:]].any(axis=1)[:, None]
+            if rope[0] >= self.n_markers:  # hangs from a fixed point or is held
+                markers = rope[rope < self.n_markers]
+                unplaced[:, markers[1:]] = ~present[:, markers].any(axis=1)[:, None]
         return unplaced
 
     def extended(self, positions: np.ndarray) -> np.ndarray:
-        """(F, M + A, 3): ``positions (F, M, 3)`` with the A fixed points found in every frame."""
-        fixed = np.broadcast_to(self.centres, (len(positions), *self.centres.shape))
-        return np.concatenate([positions, fixed], axis=1)
+        """(F, M + A, 3): ``positions (F, M, 3)`` with the A anchors (fixed points everywhere, holders where seen)."""
+        return np.concatenate([positions, self.paths], axis=1)
 
 
 def add_unused(
@@ -427,6 +450,7 @@ def add_unused(
     *,
     estimate: np.ndarray | None = None,
     from_structure: bool = True,
+    holders: np.ndarray | None = None,
 ) -> tuple[LabeledTraces, UnlabeledFrames | None]:
     """Fill gap samples from unused provisional locations (3.4.4, eq. 3.9).
 
@@ -446,6 +470,9 @@ def add_unused(
     from_structure : bool
         Find lost traces again where their rope neighbours put them
         (:func:`_on_structure`, unless ``params.min_structure_run`` is 0).
+    holders : (F, A, 3) float, optional
+        Markers on no rope that may hold a rope's end (an actor's, tracked
+        apart, 3.4.5), besides the traces on no rope in ``traces``.
 
     Returns
     -------
@@ -475,7 +502,11 @@ def add_unused(
                                              pairs, limit, params)
         take(frames, columns, spare[index])
     present = provenance != Provenance.MISSING
-    anchors = _HangingAnchors(positions, structure, params.alpha) if from_structure else None
+    anchors = None
+    if from_structure:
+        off_rope = positions[:, structure.rope_of_trace(traces.n_markers) < 0]
+        anchors = _HangingAnchors(positions, structure, params.alpha,
+                                  off_rope if holders is None else np.concatenate([off_rope, holders], axis=1))
     frames, columns, references = _gap_ends(present)
     while True:
         _grow_from_ends(positions, provenance, present, available, unused, frames, columns, references, reach, params)

@@ -89,6 +89,48 @@ HANGING_SHARE = 0.98  # share of an end's samples on its sphere: dangling and dr
 BELOW_PIVOT = 0.5  # radii a hanging end's samples lie below its fixed point (their median)
 
 
+HELD_SHARE = 0.95  # share of an end's samples, from the grip on, at one distance from the marker holding it
+MIN_HELD_SAMPLES = 100  # 1 s at 100 Hz: fewer shared samples are no evidence of a grip
+
+
+def held_point(samples: np.ndarray, holders: np.ndarray, first_rest: float, alpha: float) -> tuple[np.ndarray, float] | None:
+    """(path (F, 3), radius) of the marker a rope end is held by (a hand, a wand's tip), or None if none holds it.
+
+    ``samples (F, 3)`` are the end's samples, ``holders (F, A, 3)`` the
+    markers on no rope (an actor's, a wand's), NaN where missing. A holder
+    grips the end from frame ``g`` on if, of the frames from ``g`` on where
+    both are seen (at least :data:`MIN_HELD_SAMPLES`), :data:`HELD_SHARE`
+    keep the distance within ``alpha`` of its median over the later half of
+    the take (3.3: the rope hangs apart from the actor in the prefix and is
+    picked up after it) and that median is at most twice the end's rest
+    length; of several holders the steadiest wins. The path is the holder's
+    samples from ``g`` on (NaN before): a found marker one radius from the
+    end whenever the holder is seen (jump rope rig: the nearest hand marker
+    0.248 m from each end, within 5.5 % once the rope is in the hands).
+    """
+    best = None
+    for holder in range(holders.shape[1]):
+        distance = norms(samples - holders[:, holder])
+        frames = np.nonzero(np.isfinite(distance))[0]
+        if len(frames) < MIN_HELD_SAMPLES:
+            continue
+        radius = float(np.median(distance[frames[len(frames) // 2:]]))
+        if not 0 < radius <= 2.0 * first_rest:
+            continue
+        holds = np.abs(distance[frames] / radius - 1.0) <= alpha
+        share_from = np.cumsum(holds[::-1])[::-1] / np.arange(len(frames), 0, -1)  # share from each frame on
+        gripped = np.nonzero(share_from >= HELD_SHARE)[0]
+        if not len(gripped) or len(frames) - gripped[0] < MIN_HELD_SAMPLES:
+            continue
+        grip = gripped[0] + int(np.argmax(holds[gripped[0]:]))  # the first sample held from there on
+        spread = float(np.std(distance[frames[grip:][holds[grip:]]]) / radius)
+        if best is None or spread < best[0]:
+            path = holders[:, holder].copy()
+            path[:frames[grip]] = np.nan
+            best = (spread, path, radius)
+    return None if best is None else best[1:]
+
+
 def hanging_point(samples: np.ndarray, first_rest: float, alpha: float, min_swing: float | None = None,
                   rest: np.ndarray | None = None) -> tuple[np.ndarray, float] | None:
     """(centre (3,), radius) of the fixed point an anchored rope end hangs from, or None if it does not.

@@ -389,6 +389,7 @@ def repair_ropes(
     params: RopeParams = RopeParams(),
     *,
     held_back: UnlabeledFrames | None = None,
+    holders: np.ndarray | None = None,
 ) -> RopeRepair:
     """Rounds of repair until the ropes converge (3.4, Fig. 3.2's loop; items 4-7 of issue 3).
 
@@ -418,6 +419,9 @@ def repair_ropes(
         Locations not added back by 3.4.4 (the consensus trackers' disputed
         ones) but open to the switches, counted in the noise check and kept
         in the result's unused data.
+    holders : (F, A, 3) float, optional
+        Markers on no rope that may hold a rope's end (the actor's, tracked
+        apart); the traces on no rope in ``traces`` count too (3.4.4).
 
     Returns
     -------
@@ -446,7 +450,8 @@ def repair_ropes(
         n_before = unused.n_points
         # lost traces are found again by their rope neighbours once a round of switches has had its say: a
         # rope end on the marker two along must first go back to its own, else that marker looks lost (ribbon seed 11)
-        traces, unused = add_unused(traces, unused, structure, params.unused, estimate=estimate, from_structure=rounds > 1)
+        traces, unused = add_unused(traces, unused, structure, params.unused, estimate=estimate, from_structure=rounds > 1,
+                                    holders=holders)
         added = n_before - unused.n_points
         kept = traces
         traces = fill_gaps(traces, structure, params.gaps)
@@ -532,7 +537,8 @@ def reconstruct_ropes(
     # 3.4.5: temporary markers only carry the segmentation through noise; the rope itself
     # is then rebuilt by repairing swaps and gaps and adding unused data
     structure, actor, disputed = labeled.structure, labeled.actor, labeled.disputed
-    repaired = repair_ropes(labeled.tracked.traces, labeled.unused, structure, params, held_back=disputed)
+    repaired = repair_ropes(labeled.tracked.traces, labeled.unused, structure, params, held_back=disputed,
+                            holders=None if actor is None else actor.traces.positions)
     report = {
         "reverse": bool(reverse),
         "n_ropes": structure.n_ropes,
