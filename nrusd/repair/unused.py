@@ -371,9 +371,6 @@ def _on_structure(positions: np.ndarray, locations: np.ndarray, location_frames:
     return _long_runs(frame_index, column, index, locations[index], params.min_jump, params.min_structure_run)
 
 
-# share of a rope's anchored end's samples within alpha of one sphere for it to hang from a fixed point
-# (the dangling-ropes and dropping-rope rigs' anchored ends: 1.000; the jump rope's hand-held end 0.93;
-# the real ropes' first markers 0.30-0.66)
 class _HangingAnchors:
     """The points rope ends hang from or are held by, as rope markers, for 3.4.4's structure seeds.
 
@@ -553,9 +550,8 @@ def _grow_from_ends(positions: np.ndarray, provenance: np.ndarray, present: np.n
         by_velocity = ~np.isnan(error) & np.isfinite(params.max_prediction_error)
         near = np.where(by_velocity, error, distance) <= params.max_distance
         near &= ~(error > params.max_prediction_error)  # no velocity to go by: the candidate passes
-        slot, point, distance, error = slot[near], point[near], distance[near], error[near]
+        slot, point, distance, error, known = slot[near], point[near], distance[near], error[near], by_velocity[near]
         # an end with a velocity to go by takes no candidate but the one it predicts best (with the gate on)
-        known = ~np.isnan(error) & np.isfinite(params.max_prediction_error)
         best = np.full(len(frames), np.inf)
         np.minimum.at(best, slot[known], error[known])
         keep = ~known | (error <= best[slot])

@@ -83,9 +83,9 @@ class RopeStructure:
         return cls(ropes=tuple(ropes), rest_lengths=tuple(lengths))
 
 
-# Per-trace arrays of a traces layer (``nrusd:trace:<name>``, see nrusd.usd.points): the rope index
-# and order along the rope as 'nrusd track' writes them, plus the rest length to the next marker.
-HANGING_SHARE = 0.98  # share of an end's samples on its sphere: dangling and dropping rigs 1.000, jump rope 0.931
+# share of an end's samples on its sphere: dangling and dropping rigs 1.000, jump rope 0.931, real ropes' first
+# markers 0.30-0.66
+HANGING_SHARE = 0.98
 BELOW_PIVOT = 0.5  # radii a hanging end's samples lie below its fixed point (their median)
 
 
@@ -176,6 +176,8 @@ def hanging_point(samples: np.ndarray, first_rest: float, alpha: float, min_swin
     return None
 
 
+# Per-trace arrays of a traces layer (``nrusd:trace:<name>``, see nrusd.usd.points): the rope index
+# and order along the rope as 'nrusd track' writes them, plus the rest length to the next marker.
 PER_TRACE_ROPE = "rope"
 PER_TRACE_ORDER = "orderAlongRope"
 PER_TRACE_REST = "restLengthToNext"
