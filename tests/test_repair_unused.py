@@ -839,8 +839,10 @@ def test_a_held_point_is_the_marker_the_end_keeps_its_distance_to_from_the_grip_
     end = truth.positions[:, 1].copy()
     end[:100] = [1.0, 1.0, 1.0]  # on a hook until frame 100, then in the hand
     holders = truth.positions[:, [6, 0, 8]]  # the other rope's markers and the hand
-    path, radius = held_point(end, holders, 0.2, 0.12)
-    assert abs(radius - 0.2) < 0.01
-    assert np.isnan(path[:100]).all()
-    np.testing.assert_array_equal(path[100:], truth.positions[100:, 0])
+    held = held_point(end, holders, 0.2, 0.12)
+    assert held.holder == 1 and held.grip == 100  # the hand, from the grip on
+    assert abs(held.radius - 0.2) < 0.01
+    # a marker that keeps 0.3 m from the end exactly, as a wrist might for a while: the nearer hand still wins
+    steady = end + [0.3, 0.0, 0.0]
+    assert held_point(end, np.concatenate([steady[:, None], holders], axis=1), 0.2, 0.12).holder == 2
     assert held_point(end, truth.positions[:, [6, 8]], 0.2, 0.12) is None  # no marker keeps its distance

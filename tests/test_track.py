@@ -535,6 +535,22 @@ def test_jump_rope_structure_is_the_true_rope_order():
     assert list(found) in (list(truth), list(truth[::-1]))
 
 
+def test_a_rope_end_held_by_the_actor_is_found_again_beside_the_hand_marker():
+    from nrusd.capture.rigs import make_scene
+
+    # the turning rope loses its markers one by one within 4 s; its ends stay on spheres about the hands
+    scene = make_scene("jump-rope", seed=1, duration=10.0)
+    separated = track_rope_and_actor(scene.frames, TrackParams(stationary_seconds=scene.stationary_frames / scene.rate),
+                                     rig_rope_selection(scene))
+    labels, source = scene.frames.labels, separated.rope.source
+    scores = score_labeling(source, labels)
+    assert scores.accuracy > 0.999
+    for end in scene.structure.ropes[0][[0, -1]]:
+        own = source[500:, list(scores.marker_of_trace).index(end)]
+        seen = (labels == end) & (scene.frames.frame_of_point() >= 500)
+        assert (labels[own[own >= 0]] == end).sum() > 0.5 * seen.sum()  # 0.64 and 0.99 (0.13 and less unheld)
+
+
 def separated_jump_rope(seed: int):
     """(rope, actor) labeling accuracy of a 10 s jump-rope rig scene separated with the default parameters."""
     from nrusd.capture.rigs import make_scene
@@ -598,13 +614,18 @@ def test_a_rope_end_is_refused_off_the_sphere_about_its_fixed_point():
     # end 0 hangs 0.2 m below (0, 1, 0); trace 1 has no fixed point and may go anywhere
     pivots = np.array([[0.0, 1.0, 0.0, 0.2], [np.nan] * 4])
     locations = np.array([[0.0, 0.8, 0.0], [0.0, 0.6, 0.0], [0.0, 0.78, 0.0]])
+    unheld = np.full(2, -1)
     for end_at, kept in ((0, 0), (2, 2), (1, -1)):  # on it, within 0.15 of its radius, a segment off it
         point_of = np.array([end_at, 1 if end_at != 1 else 0])
-        _drop_off_pivot(point_of, locations, pivots, 0.15, np.zeros(2, dtype=np.int64), 10)
+        _drop_off_pivot(point_of, locations, pivots, 0.15, np.zeros(2, dtype=np.int64), 10, unheld)
         assert point_of[0] == kept and point_of[1] >= 0
+    # an end held by trace 1 may leave the sphere: a hand's marker is no joint the end swings about
+    point_of = np.array([1, 0])
+    _drop_off_pivot(point_of, locations, pivots, 0.15, np.zeros(2, dtype=np.int64), 10, np.array([1, -1]))
+    assert point_of[0] == 1
     # refused in a row beyond patience, the point is given up and the location kept
-    refused, point_of = np.array([10, 0]), np.array([1, 0])
-    _drop_off_pivot(point_of, locations, pivots, 0.15, refused, 10)
+    refused = np.array([10, 0])
+    _drop_off_pivot(point_of, locations, pivots, 0.15, refused, 10, unheld)
     assert point_of[0] == 1 and pivots[0, 3] == -np.inf
 
 

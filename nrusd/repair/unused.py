@@ -418,8 +418,10 @@ class _HangingAnchors:
             held = held_point(positions[:, end], holders, float(first_rest), alpha)
             if held is None:
                 continue
-            paths.append(held[0])
-            column, radius = [self.n_markers + len(paths) - 1], [held[1]]
+            path = holders[:, held.holder].copy()
+            path[:held.grip] = np.nan
+            paths.append(path)
+            column, radius = [self.n_markers + len(paths) - 1], [held.radius]
             rope = np.concatenate([column, rope] if at_start else [rope, column])
             rest = np.concatenate([radius, rest] if at_start else [rest, radius])
         return rope, rest

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
+from typing import NamedTuple
 
 import numpy as np
 
@@ -60,6 +61,12 @@ class RopeStructure:
         """((S, 2) int64 trace-column pairs of consecutive markers, (S,) float64 rest lengths); read-only."""
         return self._segments
 
+    def end_segments(self) -> tuple[np.ndarray, np.ndarray]:
+        """((H,) int64 columns of both ends of the ropes of two or more markers, (H,) float64 their end rest lengths)."""
+        longer = [(rope, rest) for rope, rest in zip(self.ropes, self.rest_lengths) if len(rope) > 1]
+        return (np.array([c for rope, _ in longer for c in (rope[0], rope[-1])], dtype=np.int64),
+                np.array([r for _, rest in longer for r in (rest[0], rest[-1])], dtype=np.float64))
+
     def first_segments(self) -> tuple[np.ndarray, np.ndarray]:
         """((H,) int64 anchored-end columns of the ropes of two or more markers, (H,) float64 their first rest lengths)."""
         longer = [(rope[0], rest[0]) for rope, rest in zip(self.ropes, self.rest_lengths) if len(rope) > 1]
@@ -93,8 +100,16 @@ HELD_SHARE = 0.95  # share of an end's samples, from the grip on, at one distanc
 MIN_HELD_SAMPLES = 100  # 1 s at 100 Hz: fewer shared samples are no evidence of a grip
 
 
-def held_point(samples: np.ndarray, holders: np.ndarray, first_rest: float, alpha: float) -> tuple[np.ndarray, float] | None:
-    """(path (F, 3), radius) of the marker a rope end is held by (a hand, a wand's tip), or None if none holds it.
+class Held(NamedTuple):
+    """A rope end's holder (:func:`held_point`): its column in ``holders``, the first frame it holds the end, the radius, m."""
+
+    holder: int
+    grip: int
+    radius: float
+
+
+def held_point(samples: np.ndarray, holders: np.ndarray, first_rest: float, alpha: float) -> Held | None:
+    """The marker a rope end is held by (a hand, a wand's tip), or None if none holds it.
 
     ``samples (F, 3)`` are the end's samples, ``holders (F, A, 3)`` the
     markers on no rope (an actor's, a wand's), NaN where missing. A holder
@@ -103,10 +118,14 @@ def held_point(samples: np.ndarray, holders: np.ndarray, first_rest: float, alph
     keep the distance within ``alpha`` of its median over the later half of
     the take (3.3: the rope hangs apart from the actor in the prefix and is
     picked up after it) and that median is at most twice the end's rest
-    length; of several holders the steadiest wins. The path is the holder's
-    samples from ``g`` on (NaN before): a found marker one radius from the
-    end whenever the holder is seen (jump rope rig: the nearest hand marker
-    0.248 m from each end, within 5.5 % once the rope is in the hands).
+    length; of several holders the nearest wins, with the fewest joints
+    between (jump rope rig seed 3: from the pick-up to 1.7 s after the
+    prefix the wrist marker keeps within 0.235-0.262 m of the end, but over
+    the take it ranges 0.58-1.20 of its median, where the finger marker
+    keeps within 0.94-1.10). From ``g`` on the holder
+    is a found marker one radius from the end whenever it is seen (jump rope
+    rig: the nearest hand marker 0.248 m from each end, within 5.5 % once the
+    rope is in the hands).
     """
     best = None
     for holder in range(holders.shape[1]):
@@ -123,12 +142,9 @@ def held_point(samples: np.ndarray, holders: np.ndarray, first_rest: float, alph
         if not len(gripped) or len(frames) - gripped[0] < MIN_HELD_SAMPLES:
             continue
         grip = gripped[0] + int(np.argmax(holds[gripped[0]:]))  # the first sample held from there on
-        spread = float(np.std(distance[frames[grip:][holds[grip:]]]) / radius)
-        if best is None or spread < best[0]:
-            path = holders[:, holder].copy()
-            path[:frames[grip]] = np.nan
-            best = (spread, path, radius)
-    return None if best is None else best[1:]
+        if best is None or radius < best.radius:
+            best = Held(holder, int(frames[grip]), radius)
+    return best
 
 
 def hanging_point(samples: np.ndarray, first_rest: float, alpha: float, min_swing: float | None = None,

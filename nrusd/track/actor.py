@@ -176,7 +176,10 @@ def track_rope_and_actor(
                              segments=structure.segments(), anchor_both_sides=True,
                              # an actor trace lost for long is found again where its prefix neighbours' distances
                              # hold (jump rope seeds 1-12: actor samples +10 %, rope seed 9 90.96 -> 100 %)
-                             body_links=links, progress=progress)
+                             body_links=links,
+                             # a rope end in a hand is anchored beside the hand's marker once it holds (jump rope
+                             # seeds 1-8: the tracker's rope recall 0.430 -> 0.487, accuracy 99.956 % or better)
+                             held_ends=(*structure.end_segments(), np.nonzero(~is_rope)[0]), progress=progress)
     source, temporary, is_temporary = runs[0]
     disputed = np.zeros(0, dtype=np.int64)
     if len(runs) > 1:

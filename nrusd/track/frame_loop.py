@@ -410,7 +410,7 @@ def _backdate_exchange(i, a, b, source, positions, history, n_history, residual,
 
 
 @njit(cache=True)
-def _drop_off_pivot(point_of, locations, pivots, tolerance, refused, patience):
+def _drop_off_pivot(point_of, locations, pivots, tolerance, refused, patience, holder):
     """Refuse, in place, a rope end's location off the sphere about the fixed point it hangs from.
 
     ``pivots (N, 4)``: each trace's fixed point (centre, radius; NaN radius
@@ -420,11 +420,15 @@ def _drop_off_pivot(point_of, locations, pivots, tolerance, refused, patience):
     rope's traces that slid one marker along it keeps every segment's length
     but puts the end a segment off its sphere. ``refused (N,)`` counts each
     end's refusals in a row: beyond ``patience`` the point no longer holds
-    (the bar was moved) and its radius becomes -inf, for good.
+    (the bar was moved) and its radius becomes -inf, for good. An end with a
+    ``holder (N,)`` (:func:`_follow_holders`) is not refused: the holder is a
+    marker beside the joint the end swings about, and until the nearest one
+    has shown its grip a farther one holds it, whose distance strays (jump
+    rope seed 3: rope recall of the tracker 0.36 refusing, 0.50 not).
     """
     for t in range(len(point_of)):
         radius = pivots[t, 3]
-        if point_of[t] < 0 or not np.isfinite(radius):
+        if point_of[t] < 0 or not np.isfinite(radius) or holder[t] >= 0:
             continue
         distance = np.sqrt(_squared_distance(locations[point_of[t]], pivots[t, :3]))
         if abs(distance - radius) <= tolerance * radius:
@@ -438,6 +442,28 @@ def _drop_off_pivot(point_of, locations, pivots, tolerance, refused, patience):
 
 
 @njit(cache=True)
+def _follow_holders(pivots, holder, held_radius, point_of, is_lost, locations):
+    """Centre, in place, each held rope end's sphere in ``pivots (N, 4)`` on where its holder is found in this frame.
+
+    ``holder (N,)`` is the trace holding each end (a hand's; -1 for none,
+    :func:`nrusd.rope.structure.held_point`) and ``held_radius (N,)`` the
+    end's distance from it. While the holder is unseen, or found again after
+    a gap beyond coasting (``is_lost (N,)``: its body links are yet to
+    confirm it), the end has no point (NaN radius; jump rope seed 4: an end
+    lost with its hand marker's trace took the hand marker's location).
+    """
+    for t in range(len(holder)):
+        h = holder[t]
+        if h < 0:
+            continue
+        if point_of[h] >= 0 and not is_lost[h]:
+            pivots[t, :3] = locations[point_of[h]]
+            pivots[t, 3] = held_radius[t]
+        else:
+            pivots[t, 3] = np.nan
+
+
+@njit(cache=True)
 def _taken_in_block(point_of, v, n_traces, n_locations):
     """(n_locations,) bool: the frame's locations taken by labeling ``v``'s block of ``n_traces`` in ``point_of``."""
     taken = np.zeros(n_locations, dtype=np.bool_)
@@ -448,16 +474,17 @@ def _taken_in_block(point_of, v, n_traces, n_locations):
 
 
 @njit(cache=True)
-def _find_lost_ends(point_of, locations, pivots, lost, tolerance, predicted, n_variants, n_traces):
-    """Find, in place, a lost rope end that hangs from a fixed point anywhere on its sphere.
+def _find_lost_ends(point_of, locations, pivots, lost, held, tolerance, predicted, n_variants, n_traces):
+    """Find, in place, a lost rope end that hangs from a fixed point, or is held, anywhere on its sphere.
 
     A rope lost from its end down (``lost (N,)``: the end and its neighbour
     in a gap beyond coasting) has no found marker to be found again beside,
     and its prediction has stopped where it was last seen while the rope
     swings on. Its end is on the sphere about its fixed point (``pivots (N,
-    4)``, within ``tolerance`` of the radius) and :data:`BELOW_PIVOT` radii
-    below it: the free location there nearest the prediction is taken, in
-    each of the ``n_variants`` labelings' blocks of ``n_traces``.
+    4)``, within ``tolerance`` of the radius) and, unless ``held (N,)`` by
+    a marker that moves it anywhere, :data:`BELOW_PIVOT` radii below it: the
+    free location there nearest the prediction is taken, in each of the
+    ``n_variants`` labelings' blocks of ``n_traces``.
     """
     for v in range(n_variants):
         taken = _taken_in_block(point_of, v, n_traces, len(locations))
@@ -466,7 +493,7 @@ def _find_lost_ends(point_of, locations, pivots, lost, tolerance, predicted, n_v
                 continue
             radius, best, nearest = pivots[t, 3], -1, np.inf
             for p in range(len(locations)):
-                if taken[p] or locations[p, 1] > pivots[t, 1] - BELOW_PIVOT * radius:
+                if taken[p] or (not held[t] and locations[p, 1] > pivots[t, 1] - BELOW_PIVOT * radius):
                     continue
                 distance = np.sqrt(_squared_distance(locations[p], pivots[t, :3]))
                 if abs(distance - radius) <= tolerance * radius:
@@ -594,7 +621,7 @@ def _structural_estimate(t, located, found, neighbours, beyond, chords, seen, pi
     last sighting. Eq. 3.7's second direction runs between two found
     markers: from ``j`` across to the marker on ``i``'s other side or,
     failing that, along the rope from the marker beyond ``j`` to ``j``, or
-    from the fixed point a rope end ``j`` hangs from (``pivots (N, 4)``).
+    from the fixed point a rope end ``j`` hangs from or is held by (``pivots (N, 4)``).
     NaN where unknown.
     """
     side = 0 if neighbours[t, 0] >= 0 and found[neighbours[t, 0]] else 1  # towards the anchored end first
@@ -608,7 +635,7 @@ def _structural_estimate(t, located, found, neighbours, beyond, chords, seen, pi
         across[:] = located[other] - located[j]
     elif further >= 0 and found[further]:
         across[:] = located[j] - located[further]
-    elif side == 0 and further < 0 and np.isfinite(pivots[j, 3]):
+    elif further < 0 and np.isfinite(pivots[j, 3]):
         across[:] = located[j] - pivots[j, :3]
     preliminary = seen[t] if neighbours[t, 0] < 0 else located[t]
     step_from_neighbour(located[j], preliminary, chords[t, side], across, True, alpha, beta, out)
@@ -618,7 +645,8 @@ def _structural_estimate(t, located, found, neighbours, beyond, chords, seen, pi
 def track_frames(start, stop, positions, offsets, history, n_history, gap_length, n_temporary, residual, adaptive,
                  order_of, table, rules, n_traces, search_radius, radius_growth, max_coast_frames, anchor_after_frames,
                  fold_lookback, decay,
-                 pairs, limits, segments_of, anchors_needed, body_links, body_limits, pivots, pivot_tolerance, refused, bridge_after, emit, neighbours, beyond, chords, seen, alpha, beta,
+                 pairs, limits, segments_of, anchors_needed, body_links, body_limits, pivots, pivot_tolerance, refused,
+                 holder, held_radius, bridge_after, emit, neighbours, beyond, chords, seen, alpha, beta,
                  source, temporary_positions, is_temporary):
     """Label frames ``start..stop-1``, carrying the per-trace state (updated in place) from frame to frame.
 
@@ -640,7 +668,8 @@ def track_frames(start, stop, positions, offsets, history, n_history, gap_length
     ``body_links (K, 2)``/``body_limits (K, 2)`` the anchors of traces on no
     rope and their squared (low, high) lengths, ``pivots (N, 4)`` the fixed
     points rope ends hang from (:func:`_drop_off_pivot`, within ``pivot_tolerance``,
-    given up after ``max_coast_frames`` refusals in a row, counted in ``refused (N,)``);
+    given up after ``max_coast_frames`` refusals in a row, counted in ``refused (N,)``), there held ends'
+    points found in every frame at their ``holder (N,)``, ``held_radius (N,)`` from it (:func:`_follow_holders`);
     ``bridge_after (N,)`` the frames into a gap from which eq. 3.10 steers each trace (-1 never),
     ``beyond (N, 2)`` the marker past each neighbour (:func:`_structural_estimate`).
     Writes ``source[i]`` and, with ``emit``, ``temporary_positions[i]`` and ``is_temporary[i]``.
@@ -669,13 +698,14 @@ def track_frames(start, stop, positions, offsets, history, n_history, gap_length
         point_of = np.full(n_all, -1, dtype=np.int64)
         if hi > lo:
             _match_variants(locations, predicted, radius, rules, n_traces, point_of)
-            if gate:
-                for a, b in _exchange_folded(point_of, locations, predicted, pairs, limits, segments_of):
-                    _backdate_exchange(i, a, b, source, positions, history, n_history, residual, fold_lookback,
-                                       search_radius)
-                _drop_stretched(point_of, locations, predicted, pairs, limits, False, no_one)
-                _drop_off_pivot(point_of, locations, pivots, pivot_tolerance, refused, max_coast_frames)
-                _drop_unanchored(point_of, is_lost, pairs, anchors_needed, locations, body_links, body_limits, pivots)
+        _follow_holders(pivots, holder, held_radius, point_of, is_lost, locations)
+        if hi > lo and gate:
+            for a, b in _exchange_folded(point_of, locations, predicted, pairs, limits, segments_of):
+                _backdate_exchange(i, a, b, source, positions, history, n_history, residual, fold_lookback,
+                                   search_radius)
+            _drop_stretched(point_of, locations, predicted, pairs, limits, False, no_one)
+            _drop_off_pivot(point_of, locations, pivots, pivot_tolerance, refused, max_coast_frames, holder)
+            _drop_unanchored(point_of, is_lost, pairs, anchors_needed, locations, body_links, body_limits, pivots)
         matched = point_of >= 0
         for t in range(n_all):
             if matched[t]:
@@ -718,21 +748,21 @@ def track_frames(start, stop, positions, offsets, history, n_history, gap_length
                 found_by[chosen] = True
             if gate:
                 _drop_stretched(point_of, locations, next_history, pairs, limits, True, found_by)
-                _drop_off_pivot(point_of, locations, pivots, pivot_tolerance, refused, max_coast_frames)
+                _drop_off_pivot(point_of, locations, pivots, pivot_tolerance, refused, max_coast_frames, holder)
                 _drop_unanchored(point_of, is_lost, pairs, anchors_needed, locations, body_links, body_limits, pivots)
             for t in range(n_all):
                 if retry[t] and point_of[t] >= 0:
                     matched[t] = True
                     current[t] = locations[point_of[t]]
         if hi > lo and gate:
-            # a rope lost from its end down: its end is found again on the sphere about its fixed point
+            # a rope lost from its end on: its end is found again on the sphere about its fixed point or holder
             for t in range(n_all):
-                down = neighbours[t, 1]
-                ends_lost[t] = (not matched[t] and neighbours[t, 0] < 0 and down >= 0 and not matched[down]
-                                and gap_length[t] > max_coast_frames and gap_length[down] > max_coast_frames)
+                inward = neighbours[t, 1] if neighbours[t, 0] < 0 else (neighbours[t, 0] if neighbours[t, 1] < 0 else -1)
+                ends_lost[t] = (not matched[t] and inward >= 0 and not matched[inward]
+                                and gap_length[t] > max_coast_frames and gap_length[inward] > max_coast_frames)
             if ends_lost.any():
-                _find_lost_ends(point_of, locations, pivots, ends_lost, pivot_tolerance, next_history, len(rules),
-                                n_traces)
+                _find_lost_ends(point_of, locations, pivots, ends_lost, holder >= 0, pivot_tolerance, next_history,
+                                len(rules), n_traces)
                 for t in range(n_all):
                     if ends_lost[t] and point_of[t] >= 0:
                         matched[t] = True

@@ -46,11 +46,17 @@ import numpy as np
 
 from nrusd.capture.model import LabeledTraces, Provenance, UnlabeledFrames
 from nrusd.errors import CaptureContentError, ParameterError, require
-from nrusd.rope.structure import RopeStructure, hanging_point
+from nrusd.rope.structure import (
+    MIN_HELD_SAMPLES,
+    RopeStructure,
+    hanging_point,
+    held_point,
+)
 from nrusd.track.clustering import PrefixClusters, cluster_stationary_prefix
 from nrusd.track.forward_difference import MAX_ORDER, weight_table
 from nrusd.track.frame_loop import track_frames
 from nrusd.track.structure import StructuralEstimate
+from nrusd.vectors import norms
 
 # samples that are an input location, as measured or moved unchanged by repair (swaps 3.4.2, unused data 3.4.4)
 CAPTURED_CODES = (Provenance.MEASURED, Provenance.SWAPPED, Provenance.RECOVERED_UNUSED)
@@ -298,8 +304,8 @@ PIVOT_SAMPLES = 1000
 PIVOT_SWING = 0.5  # first rest lengths an end swings before its sphere is trusted; dangling-ropes rig: within 4 s
 
 
-def _fit_pivots(pivots: np.ndarray, ends: np.ndarray, rests: np.ndarray, source: np.ndarray, positions: np.ndarray,
-                at_rest: np.ndarray, alpha: float) -> None:
+def _fit_pivots(pivots: np.ndarray, holder: np.ndarray, ends: np.ndarray, rests: np.ndarray, source: np.ndarray,
+                positions: np.ndarray, at_rest: np.ndarray, alpha: float) -> None:
     """Refit, in place, the fixed point ``pivots (N, 4)`` of every rope end in ``ends`` (NaN where it fails).
 
     From the end's found samples in motion so far (``source (F, N)`` into
@@ -307,15 +313,52 @@ def _fit_pivots(pivots: np.ndarray, ends: np.ndarray, rests: np.ndarray, source:
     them evenly spread, and where it hung in the prefix (``at_rest (N,
     3)``). A short arc fits a sphere too tight (dangling-ropes seed 74, 2.4 s
     in: radius 0.11 m for 0.2), so the fit is redone as the end swings on;
-    a point the tracker gave up (radius -inf) stays given up.
+    a point the tracker gave up (radius -inf) stays given up, and an end
+    with a ``holder (N,)`` has its point there (:func:`_find_holders`).
     """
     for end, rest in zip(ends, rests):
-        if pivots[end, 3] == -np.inf:  # given up (nrusd.track.frame_loop._drop_off_pivot)
+        if pivots[end, 3] == -np.inf or holder[end] >= 0:  # given up (nrusd.track.frame_loop._drop_off_pivot), or held
             continue
         found = source[:, end][source[:, end] >= 0]
         found = found[::max(1, len(found) // PIVOT_SAMPLES)]
         hanging = hanging_point(positions[found], float(rest), alpha, min_swing=PIVOT_SWING * rest, rest=at_rest[end])
         pivots[end] = np.nan if hanging is None else (*hanging[0], hanging[1])
+
+
+def _find_holders(holder: np.ndarray, held_radius: np.ndarray, pivots: np.ndarray, ends: np.ndarray, rests: np.ndarray,
+                  candidates: np.ndarray, n_traces: int, source: np.ndarray, positions: np.ndarray, alpha: float) -> None:
+    """Give, in place, each rope end in ``ends`` that hangs from no fixed point the trace holding it, if one does.
+
+    ``holder (N,)``/``held_radius (N,)`` as in
+    :func:`nrusd.track.frame_loop.track_frames`; ``candidates (M,)`` the
+    columns of the traces on no rope (an actor's) in each labeling's block of
+    M. From the end's found samples so far
+    (``source (F, N)``, at most :data:`PIVOT_SAMPLES` of them evenly
+    spread), among the candidates within twice its rest length of its last
+    sample, :func:`nrusd.rope.structure.held_point` finds the holder: a rope
+    end carried by a hand has no fixed point to hang from. The search goes
+    on while the end is held, as a nearer holder needs longer to show its
+    grip (jump rope rig seed 3: the wrist marker holds from 0.65 s after the
+    prefix, the finger from 1 s, and only the finger holds throughout).
+    """
+    for end, rest in zip(ends, rests):
+        if holder[end] < 0 and np.isfinite(pivots[end, 3]):  # hangs from a fixed point
+            continue
+        found = np.nonzero(source[:, end] >= 0)[0]
+        if len(found) < MIN_HELD_SAMPLES:
+            continue
+        found = found[::max(1, len(found) // PIVOT_SAMPLES)]
+        samples = positions[source[found, end]]
+        near = candidates + end - end % n_traces  # in the end's labeling
+        near_sources = source[found[-1], near]
+        near = near[(near_sources >= 0) & (norms(positions[near_sources] - samples[-1]) <= 2.0 * rest)]
+        if not len(near):
+            continue
+        rows = source[found][:, near]
+        holders = np.where((rows >= 0)[..., None], positions[np.maximum(rows, 0)], np.nan)
+        held = held_point(samples, holders, float(rest), alpha)
+        if held is not None:
+            holder[end], held_radius[end] = near[held.holder], held.radius
 
 
 def track_from_prefix(
@@ -330,6 +373,7 @@ def track_from_prefix(
     body_links: tuple[np.ndarray, np.ndarray] | None = None,
     bridge_starts: Sequence[int] | None = None,
     hanging_ends: tuple[np.ndarray, np.ndarray] | None = None,
+    held_ends: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> list[tuple[np.ndarray, np.ndarray | None, np.ndarray | None]]:
     """Label every frame after the prefix by forward-differencing prediction (second round, 3.4.1).
@@ -378,6 +422,12 @@ def track_from_prefix(
         (:func:`_fit_pivots`, every :data:`PIVOT_REFIT_CHUNKS` hundredths
         of the take), a location off that sphere is refused and the point
         anchors the end (:func:`nrusd.track.frame_loop._drop_off_pivot`).
+    held_ends : ((H,) int, (H,) float, (K,) int), optional
+        Rope end trace columns, their end segments' rest lengths, metres,
+        and the columns of the traces that may hold them (an actor's): an
+        end without a fixed point, once a trace keeps its distance to it
+        (:func:`_find_holders`, every hundredth of the take), is anchored
+        on that sphere about the trace wherever the trace is found.
     progress : callable, optional
         Called with the number of frames done since the last call.
 
@@ -438,18 +488,27 @@ def track_from_prefix(
     ends = np.concatenate([np.asarray(ends, dtype=np.int64) + v * n_traces for v in range(n_variants)])
     end_rests = np.tile(end_rests, n_variants)
     at_rest = np.tile(initial_means, (n_variants, 1))
+    holder, held_radius = np.full(n_all, -1, dtype=np.int64), np.full(n_all, np.nan)  # each end's holder, its distance
+    held, held_rests, may_hold = np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0, dtype=np.int64)
+    if held_ends is not None:
+        held = np.concatenate([np.asarray(held_ends[0], dtype=np.int64) + v * n_traces for v in range(n_variants)])
+        held_rests, may_hold = np.tile(held_ends[1], n_variants), np.asarray(held_ends[2], dtype=np.int64)
     step = max(1, (n_frames - n_prefix) // 100)
     for chunk, start in enumerate(range(n_prefix, n_frames, step)):
         stop = min(start + step, n_frames)
         if len(pairs) and chunk % PIVOT_REFIT_CHUNKS == PIVOT_REFIT_CHUNKS - 1:
-            _fit_pivots(pivots, ends, end_rests, source[n_prefix:start], frames.positions, at_rest, params.stretch_gate)
+            _fit_pivots(pivots, holder, ends, end_rests, source[n_prefix:start], frames.positions, at_rest,
+                        params.stretch_gate)
+        if len(pairs) and len(held) and len(may_hold):
+            _find_holders(holder, held_radius, pivots, held, held_rests, may_hold, n_traces, source[n_prefix:start],
+                          frames.positions, params.stretch_gate)
         track_frames(start, stop, frames.positions, frames.frame_offsets, history, n_history, gap_length, n_temporary,
                      residual, params.adaptive_order, order_of, table, rules, n_traces,
                      params.search_radius, params.search_radius * params.gap_radius_growth, params.max_coast_frames,
                      params.anchor_after_frames, params.fold_lookback,
                      params.order_residual_decay, pairs, limits, segments_of, anchors_needed, links, link_limits,
-                     pivots, params.stretch_gate, refused, temporary.bridge_after, emit, temporary.neighbours,
-                     temporary.beyond, temporary.chords, temporary.seen,
+                     pivots, params.stretch_gate, refused, holder, held_radius, temporary.bridge_after, emit,
+                     temporary.neighbours, temporary.beyond, temporary.chords, temporary.seen,
                      temporary.alpha, temporary.beta, source, temporary_positions, is_temporary)
         if progress is not None and stop - start == step:
             progress(step)
