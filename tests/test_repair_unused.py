@@ -12,6 +12,7 @@ from nrusd.errors import CaptureContentError, ParameterError
 from nrusd.repair.unused import (
     UnusedParams,
     add_unused,
+    add_unused_and_held_back,
     give_up_stretching_runs,
     hand_over_bridging_runs,
     switch_at_jumps,
@@ -224,6 +225,27 @@ def test_a_lost_rope_end_is_found_again_where_its_neighbour_says(ropes):
     traces, points = _hidden_then_back_elsewhere(truth, end, slice(60, 80), truth.n_frames - 19)
     short, _ = add_unused(traces, cloud(truth.n_frames, points, truth.meta), structure)
     assert (short.provenance[60:, end] == Provenance.MISSING).all()
+
+
+def test_held_back_locations_are_found_again_as_a_run_on_a_lost_traces_shell_but_never_from_a_gap_end(ropes):
+    truth, structure = ropes
+    end = 4
+    nothing = cloud(truth.n_frames, {}, truth.meta)
+    # the end back elsewhere after 20 frames unseen, all its locations disputed by the trackers
+    traces, points = _hidden_then_back_elsewhere(truth, end, slice(60, 80), 80)
+    found, left, held = add_unused_and_held_back(traces, nothing, cloud(truth.n_frames, points, truth.meta), structure)
+    assert (found.provenance[80:, end] == Provenance.RECOVERED_UNUSED).all()
+    np.testing.assert_array_equal(found.positions[80:, end], truth.positions[80:, end])
+    assert left.n_points == 0 and held.n_points == 0
+    # seen all along from the gap's start: as unused data the gap end grows into it, held back it does not
+    positions = truth.positions.copy()
+    positions[60:, end] = np.nan
+    traces = LabeledTraces.from_positions(positions, truth.meta)
+    seen = cloud(truth.n_frames, {f: [truth.positions[f, end]] for f in range(60, truth.n_frames)}, truth.meta)
+    grown, _ = add_unused(traces, seen, structure, from_structure=False)
+    assert (grown.provenance[60:, end] == Provenance.RECOVERED_UNUSED).all()
+    kept, left, held = add_unused_and_held_back(traces, nothing, seen, structure, from_structure=False)
+    assert (kept.provenance[60:, end] == Provenance.MISSING).all() and held.n_points == seen.n_points
 
 
 def test_the_repair_rounds_go_on_to_find_a_lost_end_by_its_neighbour_when_the_first_changes_nothing(ropes):

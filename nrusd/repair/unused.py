@@ -453,6 +453,8 @@ def add_unused(
 ) -> tuple[LabeledTraces, UnlabeledFrames | None]:
     """Fill gap samples from unused provisional locations (3.4.4, eq. 3.9).
 
+    :func:`add_unused_and_held_back` with nothing held back.
+
     Parameters
     ----------
     traces : LabeledTraces
@@ -480,8 +482,42 @@ def add_unused(
     """
     if unused is None or unused.n_points == 0:
         return traces, unused
+    traces, unused, _ = add_unused_and_held_back(traces, unused, None, structure, params, estimate=estimate,
+                                                 from_structure=from_structure, holders=holders)
+    return traces, unused
+
+
+def add_unused_and_held_back(
+    traces: LabeledTraces,
+    unused: UnlabeledFrames,
+    held_back: UnlabeledFrames | None,
+    structure: RopeStructure,
+    params: UnusedParams = UnusedParams(),
+    *,
+    estimate: np.ndarray | None = None,
+    from_structure: bool = True,
+    holders: np.ndarray | None = None,
+) -> tuple[LabeledTraces, UnlabeledFrames, UnlabeledFrames | None]:
+    """:func:`add_unused`, with ``held_back`` locations found again only as runs on a lost trace's shell.
+
+    The consensus trackers' disputed locations (:func:`nrusd.track.tracker.agree_sources`)
+    are where the trackers contradicted each other, so no gap end grows into
+    them by its prediction (eq. 3.9) and no fill finds them: an exchange the
+    trackers disagreed on would come back with them. A run of them alone on
+    one lost trace's shell for ``params.min_structure_run`` frames
+    (:func:`_on_structure`) is evidence of its own, and what grows from there
+    is as for any structure seed (dangling-ropes seeds 1-100, 10 s: rope
+    recall 0.924 -> 0.937, 89 -> 90 seeds >= 99.9 %, none worse; the worst
+    99.717 % and no stretch either way; grown into from gap ends as well,
+    recall 0.946 but 80 seeds). Returns the traces, the locations still
+    unused and those still held back.
+    """
     require(unused.n_frames == traces.n_frames, CaptureContentError,
             f"unused points span {unused.n_frames} frames but the traces {traces.n_frames}")
+    held = np.zeros(unused.n_points, dtype=bool)  # (P,) over the merged locations: held back
+    if held_back is not None and held_back.n_points:
+        held = np.concatenate([held, np.ones(held_back.n_points, dtype=bool)])[unused.merge_order(held_back)]
+        unused = unused.merged(held_back)
     positions = traces.positions.copy()
     provenance = traces.provenance.copy()
     reach = RopeReach(structure, traces.n_markers, params.alpha)
@@ -496,7 +532,7 @@ def add_unused(
         available[points] = False
 
     if estimate is not None and params.max_fill_error > 0 and len(pairs):
-        spare = np.nonzero(available)[0]
+        spare = np.nonzero(available & ~held)[0]
         frames, columns, index = _along_fill(positions, estimate, unused.positions[spare], location_frames[spare],
                                              pairs, limit, params)
         take(frames, columns, spare[index])
@@ -508,7 +544,9 @@ def add_unused(
                                   off_rope if holders is None else np.concatenate([off_rope, holders], axis=1))
     frames, columns, references = _gap_ends(present)
     while True:
-        _grow_from_ends(positions, provenance, present, available, unused, frames, columns, references, reach, params)
+        growable = available & ~held
+        _grow_from_ends(positions, provenance, present, growable, unused, frames, columns, references, reach, params)
+        available &= growable | held
         if anchors is None:
             break
         # lost traces found again where their found neighbours say, then grown like gap ends, until none is
@@ -520,7 +558,8 @@ def add_unused(
         take(frames, columns, spare[index])
         present[frames, columns] = True
         frames, columns, references = _new_gap_ends(present, frames, columns)
-    return traces.replace(positions=positions, provenance=provenance), _subset(unused, available)
+    return (traces.replace(positions=positions, provenance=provenance), _subset(unused, available & ~held),
+            None if held_back is None else _subset(unused, available & held))
 
 
 def _grow_from_ends(positions: np.ndarray, provenance: np.ndarray, present: np.ndarray, available: np.ndarray,

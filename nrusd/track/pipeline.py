@@ -44,7 +44,7 @@ from nrusd.repair.swaps import METHODS as SWAP_METHODS
 from nrusd.repair.swaps import SwapParams, move_ends_into_lost_middles, repair_swaps
 from nrusd.repair.unused import (
     UnusedParams,
-    add_unused,
+    add_unused_and_held_back,
     give_up_stretching_runs,
     hand_over_bridging_runs,
     switch_at_jumps,
@@ -416,9 +416,10 @@ def repair_ropes(
     params : RopeParams
         Its ``track`` part only sets the radius of the noise check.
     held_back : UnlabeledFrames, optional
-        Locations not added back by 3.4.4 (the consensus trackers' disputed
-        ones) but open to the switches, counted in the noise check and kept
-        in the result's unused data.
+        Locations 3.4.4 finds again only as runs on a lost trace's shell
+        (the consensus trackers' disputed ones,
+        :func:`~nrusd.repair.unused.add_unused_and_held_back`), open to the
+        switches, counted in the noise check and kept in the result's unused data.
     holders : (F, A, 3) float, optional
         Markers on no rope that may hold a rope's end (the actor's, tracked
         apart); the traces on no rope in ``traces`` count too (3.4.4).
@@ -447,12 +448,13 @@ def repair_ropes(
                     | (np.isnan(switched.traces.positions) & np.isnan(traces.positions)))
             switched_traces[name] = int((~same.all(axis=(0, 2))).sum())  # traces changed
             traces, unused, held_back = switched.traces, switched.unused, switched.held_back
-        n_before = unused.n_points
+        n_before = unused.n_points + held_back.n_points
         # lost traces are found again by their rope neighbours once a round of switches has had its say: a
         # rope end on the marker two along must first go back to its own, else that marker looks lost (ribbon seed 11)
-        traces, unused = add_unused(traces, unused, structure, params.unused, estimate=estimate, from_structure=rounds > 1,
-                                    holders=holders)
-        added = n_before - unused.n_points
+        traces, unused, held_back = add_unused_and_held_back(traces, unused, held_back, structure, params.unused,
+                                                             estimate=estimate, from_structure=rounds > 1,
+                                                             holders=holders)
+        added = n_before - unused.n_points - held_back.n_points
         kept = traces
         traces = fill_gaps(traces, structure, params.gaps)
         checks = check_ropes(traces, unused.merged(held_back), structure, params)
