@@ -47,6 +47,7 @@ import numpy as np
 from nrusd.capture.model import LabeledTraces, Provenance, UnlabeledFrames
 from nrusd.errors import CaptureContentError, ParameterError, require
 from nrusd.rope.structure import (
+    HELD_SHARE,
     MIN_HELD_SAMPLES,
     RopeStructure,
     hanging_point,
@@ -325,6 +326,26 @@ def _fit_pivots(pivots: np.ndarray, holder: np.ndarray, ends: np.ndarray, rests:
         pivots[end] = np.nan if hanging is None else (*hanging[0], hanging[1])
 
 
+def _steady_lately(source: np.ndarray, positions: np.ndarray, recent: np.ndarray, end: int, candidates: np.ndarray,
+                   rest: float, alpha: float) -> np.ndarray:
+    """(K,) bool: the ``candidates`` that keep their distance to rope trace ``end`` over its ``recent`` found frames.
+
+    As :func:`nrusd.rope.structure.held_point` asks of a holder from its
+    grip on: :data:`~nrusd.rope.structure.HELD_SHARE` of the frames both
+    are found in within ``alpha`` of the median distance, at most twice
+    ``rest``. A first test over few frames, so that the full one looks at
+    only a hand's markers.
+    """
+    rows = source[recent][:, candidates]  # (R, K)
+    seen = rows >= 0
+    distance = np.where(seen, norms(positions[source[recent, end]][:, None] - positions[np.maximum(rows, 0)]), np.nan)
+    steady = seen.any(axis=0)
+    median = np.full(len(candidates), np.inf)
+    median[steady] = np.nanmedian(distance[:, steady], axis=0)
+    holds = np.abs(distance / median - 1.0) <= alpha
+    return steady & (median <= 2.0 * rest) & (holds.sum(axis=0) >= HELD_SHARE * seen.sum(axis=0))
+
+
 def _find_holders(holder: np.ndarray, held_radius: np.ndarray, pivots: np.ndarray, ends: np.ndarray, rests: np.ndarray,
                   candidates: np.ndarray, n_traces: int, source: np.ndarray, positions: np.ndarray, alpha: float) -> None:
     """Give, in place, each rope end in ``ends`` that hangs from no fixed point the trace holding it, if one does.
@@ -335,7 +356,8 @@ def _find_holders(holder: np.ndarray, held_radius: np.ndarray, pivots: np.ndarra
     M. From the end's found samples so far
     (``source (F, N)``, at most :data:`PIVOT_SAMPLES` of them evenly
     spread), among the candidates within twice its rest length of its last
-    sample, :func:`nrusd.rope.structure.held_point` finds the holder: a rope
+    sample and steady about it lately (:func:`_steady_lately`),
+    :func:`nrusd.rope.structure.held_point` finds the holder: a rope
     end carried by a hand has no fixed point to hang from. The search goes
     on while the end is held, as a nearer holder needs longer to show its
     grip (jump rope rig seed 3: the wrist marker holds from 0.65 s after the
@@ -347,13 +369,15 @@ def _find_holders(holder: np.ndarray, held_radius: np.ndarray, pivots: np.ndarra
         found = np.nonzero(source[:, end] >= 0)[0]
         if len(found) < MIN_HELD_SAMPLES:
             continue
-        found = found[::max(1, len(found) // PIVOT_SAMPLES)]
-        samples = positions[source[found, end]]
         near = candidates + end - end % n_traces  # in the end's labeling
-        near_sources = source[found[-1], near]
-        near = near[(near_sources >= 0) & (norms(positions[near_sources] - samples[-1]) <= 2.0 * rest)]
+        last = source[found[-1], near]
+        near = near[(last >= 0) & (norms(positions[last] - positions[source[found[-1], end]]) <= 2.0 * rest)]
+        if len(near):
+            near = near[_steady_lately(source, positions, found[-MIN_HELD_SAMPLES:], end, near, rest, alpha)]
         if not len(near):
             continue
+        found = found[::max(1, len(found) // PIVOT_SAMPLES)]
+        samples = positions[source[found, end]]
         rows = source[found][:, near]
         holders = np.where((rows >= 0)[..., None], positions[np.maximum(rows, 0)], np.nan)
         held = held_point(samples, holders, float(rest), alpha)
