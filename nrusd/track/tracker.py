@@ -326,6 +326,9 @@ def _fit_pivots(pivots: np.ndarray, holder: np.ndarray, ends: np.ndarray, rests:
         pivots[end] = np.nan if hanging is None else (*hanging[0], hanging[1])
 
 
+RECENT_FRAMES = 4 * MIN_HELD_SAMPLES  # the frames an end's holder search looks at first
+
+
 def _steady_lately(source: np.ndarray, positions: np.ndarray, recent: np.ndarray, end: int, candidates: np.ndarray,
                    rest: float, alpha: float) -> np.ndarray:
     """(K,) bool: the ``candidates`` that keep their distance to rope trace ``end`` over its ``recent`` found frames.
@@ -355,27 +358,32 @@ def _find_holders(holder: np.ndarray, held_radius: np.ndarray, pivots: np.ndarra
     columns of the traces on no rope (an actor's) in each labeling's block of
     M. From the end's found samples so far
     (``source (F, N)``, at most :data:`PIVOT_SAMPLES` of them evenly
-    spread), among the candidates within twice its rest length of its last
-    sample and steady about it lately (:func:`_steady_lately`),
+    spread), if it was found :data:`~nrusd.rope.structure.MIN_HELD_SAMPLES`
+    times in the last :data:`RECENT_FRAMES`, among the candidates within
+    twice its rest length of its last sample and steady about it lately
+    (:func:`_steady_lately`),
     :func:`nrusd.rope.structure.held_point` finds the holder: a rope
     end carried by a hand has no fixed point to hang from. The search goes
     on while the end is held, as a nearer holder needs longer to show its
     grip (jump rope rig seed 3: the wrist marker holds from 0.65 s after the
     prefix, the finger from 1 s, and only the finger holds throughout).
     """
-    for end, rest in zip(ends, rests):
+    first_recent = max(len(source) - RECENT_FRAMES, 0)
+    recently_found = (source[first_recent:, ends] >= 0).T  # (H, R)
+    for end, rest, found in zip(ends, rests, recently_found):
         if holder[end] < 0 and np.isfinite(pivots[end, 3]):  # hangs from a fixed point
             continue
-        found = np.nonzero(source[:, end] >= 0)[0]
-        if len(found) < MIN_HELD_SAMPLES:
+        recent = np.nonzero(found)[0][-MIN_HELD_SAMPLES:] + first_recent
+        if len(recent) < MIN_HELD_SAMPLES:
             continue
         near = candidates + end - end % n_traces  # in the end's labeling
-        last = source[found[-1], near]
-        near = near[(last >= 0) & (norms(positions[last] - positions[source[found[-1], end]]) <= 2.0 * rest)]
+        last = source[recent[-1], near]
+        near = near[(last >= 0) & (norms(positions[last] - positions[source[recent[-1], end]]) <= 2.0 * rest)]
         if len(near):
-            near = near[_steady_lately(source, positions, found[-MIN_HELD_SAMPLES:], end, near, rest, alpha)]
+            near = near[_steady_lately(source, positions, recent, end, near, rest, alpha)]
         if not len(near):
             continue
+        found = np.nonzero(source[:, end] >= 0)[0]
         found = found[::max(1, len(found) // PIVOT_SAMPLES)]
         samples = positions[source[found, end]]
         rows = source[found][:, near]
