@@ -13,6 +13,7 @@ from nrusd.repair.unused import (
     UnusedParams,
     add_unused,
     add_unused_and_held_back,
+    give_up_ambiguous_runs,
     give_up_stretching_runs,
     hand_over_bridging_runs,
     switch_at_jumps,
@@ -738,6 +739,34 @@ def _stretching_run_scene(wrong_start: int, wrong_stop: int, jump_at: int | None
     structure = RopeStructure((np.arange(3),), (np.array([0.2, 0.2]),))
     points = {f: [truth[f, 1]] for f in range(wrong_start, wrong_stop)}
     return LabeledTraces.from_positions(positions, meta), cloud(n_frames, points, meta), structure, truth
+
+
+def test_a_run_on_another_ropes_lost_end_off_its_own_shell_is_given_up():
+    # two ropes hanging 0.15 m apart, segments 0.2 m: rope B's end lies within reach of B's found fourth marker
+    # but 0.25 m from rope A's fourth, off A's shell, though not beyond A's reach either (eq. 3.4 passes)
+    heights = np.array([1.0, 0.8, 0.6, 0.4, 0.2])
+    rope_a = np.column_stack([np.zeros(5), heights, np.zeros(5)])
+    positions = np.tile(np.concatenate([rope_a, rope_a + [0.15, 0.0, 0.0]])[None], (40, 1, 1))
+    structure = RopeStructure((np.arange(5), np.arange(5, 10)), (np.full(4, 0.2), np.full(4, 0.2)))
+    meta = CaptureMeta(rate=100.0, source_format="synthetic")
+    positions[:, 9] = np.nan  # rope B's end lost all along
+    positions[:, 4] = np.nan
+    positions[10:30, 4] = positions[0, 8] + [0.0, -0.2, 0.0]  # A's end trace on B's end for 20 frames
+    unused = cloud(40, {}, meta)
+    kept, left, _, given_up = give_up_ambiguous_runs(LabeledTraces.from_positions(positions, meta), unused, structure)
+    assert given_up[10:30, 4].all() and given_up.sum() == 20 and left.n_points == 20
+    assert np.isnan(kept.positions[:, 4]).all()
+    # on its own marker the run stays: off rope B's reach (0.25 m from B's fourth marker) and on its own shell
+    positions[10:30, 4] = rope_a[4]
+    _, _, _, given_up = give_up_ambiguous_runs(LabeledTraces.from_positions(positions, meta), unused, structure)
+    assert not given_up.any()
+    # with rope B's end found, no lost trace may own the run
+    positions[10:30, 4] = positions[0, 8] + [0.0, -0.2, 0.0]
+    positions[:, 9] = rope_a[4] + [0.15, 0.0, 0.0]
+    positions[10:30, 9] = np.nan
+    positions[[9, 30], 9] = positions[0, 8] + [0.0, -0.2, 0.0]  # found a frame either side
+    _, _, _, given_up = give_up_ambiguous_runs(LabeledTraces.from_positions(positions, meta), unused, structure)
+    assert not given_up.any()
 
 
 def test_the_shorter_of_two_runs_that_stretch_the_rope_is_given_up_whole():

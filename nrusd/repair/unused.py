@@ -79,7 +79,7 @@ from scipy.spatial import cKDTree
 
 from nrusd.capture.model import CaptureMeta, LabeledTraces, Provenance, UnlabeledFrames
 from nrusd.errors import CaptureContentError, ParameterError, require
-from nrusd.repair.gaps import find_gaps
+from nrusd.repair.gaps import Gap, find_gaps
 from nrusd.repair.stretch import RopeReach, check_alpha
 from nrusd.rope.structure import RopeStructure, hanging_point, held_point
 from nrusd.vectors import norms
@@ -1225,6 +1225,92 @@ def _runs_between_jumps(positions: np.ndarray, present: np.ndarray, min_jump: fl
     return np.where(present, numbers, -1)
 
 
+# share of a run's frames beside a found rope neighbour that it lies on its trace's shell, below which a run
+# another rope's lost trace may own is given up; dangling-ropes seeds 13 and 86: the wrong runs 0.29 and 0.43,
+# the right ones 0.95-1.00
+AMBIGUOUS_SHELL_SHARE = 0.8
+
+
+def give_up_ambiguous_runs(
+    traces: LabeledTraces,
+    unused: UnlabeledFrames,
+    structure: RopeStructure,
+    params: UnusedParams = UnusedParams(),
+) -> Switched:
+    """Give the unused data a rope trace's run that another rope's lost trace may own and its own rope disowns.
+
+    Where two ropes' ends hang close and both their markers' traces are lost,
+    one trace may take the other rope's marker and keep it for tens of frames
+    without stretching its rope (dangling-ropes seed 86: marker 19's trace
+    on marker 14 for 44 frames; seed 13: marker 4's on marker 9 for 31). A run
+    (a trace's samples between gaps) is given up when, throughout and a
+    frame either side, a trace of another rope is lost, some marker of that
+    rope is found and the run is within its reach
+    (:meth:`RopeReach.within_reach`), and the run lies on its own trace's
+    shell (:func:`_on_shells`: every found rope neighbour's segment within
+    ``alpha`` of rest) in fewer than :data:`AMBIGUOUS_SHELL_SHARE` of its
+    frames beside a found neighbour: a hanging rope keeps its chords near
+    rest. The runs most off their shells go first, and a run given up no
+    longer counts against its neighbours' shells.
+
+    Returns
+    -------
+    Switched
+        As :func:`give_up_stretching_runs`.
+    """
+    positions = traces.positions.copy()
+    present = traces.provenance != Provenance.MISSING
+    reach = RopeReach(structure, traces.n_markers, params.alpha)
+    pairs, rest = reach.segments
+    rope_of = reach.rope_of
+
+    def shell_share(run: Gap) -> float:
+        """Share of the run's frames beside a found rope neighbour on its shell (1 where it has none)."""
+        t, frames = run.column, np.arange(run.start, run.stop)
+        neighbours = np.concatenate([pairs[pairs[:, 0] == t, 1], pairs[pairs[:, 1] == t, 0]])
+        beside = present[frames][:, neighbours].any(axis=1)
+        if not beside.any():
+            return 1.0
+        on_shell = _on_shells(positions, present, frames, positions[frames, t], pairs, rest, params.alpha)[:, t]
+        return float(on_shell[beside].mean())
+
+    def owned_elsewhere(run: Gap) -> bool:
+        """Whether another rope's trace, lost throughout, has a found rope mate and reaches the run throughout."""
+        t, frames = run.column, np.arange(run.start, run.stop)
+        lost = ~present[max(run.start - 1, 0):run.stop + 1].any(axis=0)
+        rivals = np.nonzero(lost & (rope_of >= 0) & (rope_of != rope_of[t]))[0]
+        if not len(rivals):
+            return False
+        within = reach.within_reach(positions, frames, positions[frames, t])
+        for u in rivals:
+            rope_mates = (rope_of == rope_of[u]) & (np.arange(len(rope_of)) != u)
+            if present[frames][:, rope_mates].any(axis=1).all() and within[:, u].all():
+                return True
+        return False
+
+    runs = [run for run in find_gaps(~present) if rope_of[run.column] >= 0]  # samples between gaps
+    suspects = sorted((share, k) for k, run in enumerate(runs)
+                      if (share := shell_share(run)) < AMBIGUOUS_SHELL_SHARE and owned_elsewhere(run))
+    given_up = np.zeros(present.shape, dtype=bool)
+    for _, k in suspects:
+        run = runs[k]
+        if shell_share(run) < AMBIGUOUS_SHELL_SHARE and owned_elsewhere(run):
+            given_up[run.start:run.stop, run.column] = True
+            present[run.start:run.stop, run.column] = False
+            positions[run.start:run.stop, run.column] = np.nan
+    return _give_up(traces, unused, given_up)
+
+
+def _give_up(traces: LabeledTraces, unused: UnlabeledFrames | None, given_up: np.ndarray) -> Switched:
+    """The traces without the samples ``given_up (F, M)`` and the unused data with them (a :class:`Switched`)."""
+    positions, provenance = traces.positions.copy(), traces.provenance.copy()
+    positions[given_up], provenance[given_up] = np.nan, Provenance.MISSING
+    frame, column = np.nonzero(given_up)
+    dropped = _by_frame(frame, traces.positions[frame, column], traces.n_frames, traces.meta)
+    return Switched(traces.replace(positions=positions, provenance=provenance),
+                    dropped if unused is None else unused.merged(dropped), None, given_up)
+
+
 def give_up_stretching_runs(
     traces: LabeledTraces,
     unused: UnlabeledFrames | None,
@@ -1251,8 +1337,8 @@ def give_up_stretching_runs(
         The traces, the unused locations with the given-up samples, no
         held-back locations, and where the given-up samples were.
     """
-    positions, provenance = traces.positions.copy(), traces.provenance.copy()
-    present = provenance != Provenance.MISSING
+    positions = traces.positions.copy()
+    present = traces.provenance != Provenance.MISSING
     reach = RopeReach(structure, traces.n_markers, params.alpha)
     given_up = np.zeros(present.shape, dtype=bool)
     while True:
@@ -1266,8 +1352,5 @@ def give_up_stretching_runs(
         if not drop.any():
             break
         given_up |= drop
-        positions[drop], provenance[drop], present[drop] = np.nan, Provenance.MISSING, False
-    frame, column = np.nonzero(given_up)
-    dropped = _by_frame(frame, traces.positions[frame, column], traces.n_frames, traces.meta)
-    return Switched(traces.replace(positions=positions, provenance=provenance),
-                    dropped if unused is None else unused.merged(dropped), None, given_up)
+        positions[drop], present[drop] = np.nan, False
+    return _give_up(traces, unused, given_up)

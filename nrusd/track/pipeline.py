@@ -45,6 +45,7 @@ from nrusd.repair.swaps import SwapParams, move_ends_into_lost_middles, repair_s
 from nrusd.repair.unused import (
     UnusedParams,
     add_unused_and_held_back,
+    give_up_ambiguous_runs,
     give_up_stretching_runs,
     hand_over_bridging_runs,
     switch_at_jumps,
@@ -404,7 +405,9 @@ def repair_ropes(
     Where it would stop, the runs that still stretch a rope are given up to
     the unused data (:func:`~nrusd.repair.unused.give_up_stretching_runs`), as
     a last resort once the rules that explain a stretch have had their say,
-    and another round follows.
+    and another round follows. After the last round, runs that another
+    rope's lost trace may own and their own rope disowns are given up too
+    (:func:`~nrusd.repair.unused.give_up_ambiguous_runs`) and the gaps filled again.
 
     Parameters
     ----------
@@ -486,6 +489,12 @@ def repair_ropes(
             break  # else another round: 3.4.4 may give the given-up locations to the traces they fit
         estimate = traces.positions
         traces = _drop_fills(traces)
+    # after the rounds: a run on another rope's lost marker that its own rope disowns stretches nothing, so no rule saw it
+    kept, unused, _, ambiguous = give_up_ambiguous_runs(kept, unused, structure, params.unused)
+    n_ambiguous = int(ambiguous.sum())
+    if n_ambiguous:
+        traces = fill_gaps(kept, structure, params.gaps)
+        checks = check_ropes(traces, unused.merged(held_back), structure, params)
     unused = unused.merged(held_back)
     converged = np.array([row["converged"] for row in checks], dtype=bool)
     report = {
@@ -495,6 +504,7 @@ def repair_ropes(
         "bridging_runs_moved": n_bridging,
         "recovered_unused": n_recovered,
         "stretching_samples_given_up": n_given_up,
+        "ambiguous_samples_given_up": n_ambiguous,
         **n_switched,
         "unused_left": int(unused.n_points),
         "converged": converged.tolist(),
