@@ -1267,12 +1267,15 @@ def give_up_ambiguous_runs(
     def shell_share(run: Gap) -> float:
         """Share of the run's frames beside a found rope neighbour on its shell (1 where it has none)."""
         t, frames = run.column, np.arange(run.start, run.stop)
-        neighbours = np.concatenate([pairs[pairs[:, 0] == t, 1], pairs[pairs[:, 1] == t, 0]])
-        beside = present[frames][:, neighbours].any(axis=1)
+        ends = (pairs == t).any(axis=1)
+        neighbours, lengths = pairs[ends].sum(axis=1) - t, rest[ends]  # the other end of each of t's segments
+        known = present[frames][:, neighbours]  # (N, K)
+        beside = known.any(axis=1)
         if not beside.any():
             return 1.0
-        on_shell = _on_shells(positions, present, frames, positions[frames, t], pairs, rest, params.alpha)[:, t]
-        return float(on_shell[beside].mean())
+        distance = norms(positions[frames, t][:, None] - positions[frames][:, neighbours])
+        fits = ((1.0 - params.alpha) * lengths < distance) & (distance <= (1.0 + params.alpha) * lengths)
+        return float((fits | ~known).all(axis=1)[beside].mean())  # as _on_shells, for t alone
 
     def owned_elsewhere(run: Gap) -> bool:
         """Whether another rope's trace, lost throughout, has a found rope mate and reaches the run throughout."""
