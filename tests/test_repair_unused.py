@@ -652,6 +652,31 @@ def test_a_run_that_bridges_another_traces_gap_moves_into_it():
     np.testing.assert_array_equal(moved.positions[:40], traces.positions[:40])
 
 
+def test_a_run_that_one_side_of_a_longer_gap_carries_on_moves_into_it():
+    # the marker was lost 10 frames before the other rope's end jumped onto it; its trace is found again
+    # on it the frame after that end jumps back to its own marker: only the gap's later side carries on
+    truth, traces, structure = _bridged_gap_scene()
+    positions = traces.positions.copy()
+    positions[30:40, 2] = np.nan
+    positions[60:63, 5] = truth[60:63, 5]
+    moved, n_moved = hand_over_bridging_runs(LabeledTraces.from_positions(positions, traces.meta), structure)
+    assert n_moved == 1
+    np.testing.assert_array_equal(moved.positions[40:, 2], truth[40:, 2])
+    assert np.isnan(moved.positions[30:40, 2]).all() and (moved.provenance[40:60, 2] == Provenance.SWAPPED).all()
+    np.testing.assert_array_equal(moved.positions[60:, 5], truth[60:, 5])
+    assert np.isnan(moved.positions[40:60, 5]).all()
+    # found again a frame later, the run does not carry it on there: kept
+    hidden = positions.copy()
+    hidden[60, 2] = np.nan
+    assert hand_over_bridging_runs(LabeledTraces.from_positions(hidden, traces.meta), structure)[1] == 0
+    # found again 3 cm off the run's way, the trace is on another marker, or the run is not its own: kept
+    positions[60:, 2] += [0.03, 0.0, 0.0]
+    same = LabeledTraces.from_positions(positions, traces.meta)
+    moved, n_moved = hand_over_bridging_runs(same, structure)
+    assert n_moved == 0
+    np.testing.assert_array_equal(moved.positions, same.positions)
+
+
 def test_a_run_that_is_its_traces_own_way_stays():
     # the same frames held by a trace that goes on smoothly into them: its own marker, whatever fits the gap
     truth, traces, structure = _bridged_gap_scene()

@@ -143,16 +143,29 @@ def test_the_bridged_consensus_labeling_disputes_a_latch_onto_a_lost_marker():
     assert chain[True, False] >= 0.999 and chain[False, False] < chain[True, False]
 
 
-def test_rope_traces_swapped_where_two_ropes_touch_are_exchanged_back():
+def _ten_seconds_of_dangling_ropes(seed: int):
+    """(scene, RopeReconstruction) of the dangling-ropes rig, seed ``seed``, 10 s, midpoint gap filling."""
     from nrusd.capture.rigs import make_scene
-    from nrusd.eval.traces import evaluate_traces
     from nrusd.repair.gaps import GapParams
+
+    scene = make_scene("dangling-ropes", seed=seed, duration=10.0)
+    params = RopeParams(track=TrackParams(stationary_seconds=scene.stationary_frames / scene.rate),
+                        gaps=GapParams(method="midpoint"))
+    return scene, reconstruct_ropes(scene.frames, params)
+
+
+def test_rope_traces_swapped_where_two_ropes_touch_are_exchanged_back():
+    from nrusd.eval.traces import evaluate_traces
 
     # seed 20: a rope's end and the next rope's fourth marker swap where the ropes touch, so nothing
     # stretches there; the wrong run ends stretching, the end goes on in the unused data (98.51 % before)
-    scene = make_scene("dangling-ropes", seed=20, duration=10.0)
-    params = RopeParams(track=TrackParams(stationary_seconds=scene.stationary_frames / scene.rate),
-                        gaps=GapParams(method="midpoint"))
-    result = reconstruct_ropes(scene.frames, params)
+    scene, result = _ten_seconds_of_dangling_ropes(20)
     assert result.report["labeling"]["accuracy"] >= 0.999 and result.report["switched_at_passes"] >= 2
     assert evaluate_traces(result.traces, scene.truth, result.structure)["stretch"]["stretched_where_truth_is_not"] == 0
+
+
+def test_a_run_on_another_ropes_marker_moves_to_its_trace_found_again_where_the_run_leaves_off():
+    # seed 26: three folded rope ends meet; a rope end's trace keeps the next rope's end for 31 frames,
+    # while that end's own trace is lost 7 frames before and found again on it the frame after (99.725 %)
+    _, result = _ten_seconds_of_dangling_ropes(26)
+    assert result.report["labeling"]["accuracy"] >= 0.999 and result.report["bridging_runs_moved"] >= 1

@@ -1147,18 +1147,29 @@ def hand_over_bridging_runs(
     structure: RopeStructure,
     params: UnusedParams = UnusedParams(),
 ) -> tuple[LabeledTraces, int]:
-    """Give a rope trace's gap the other trace's run that bridges it, where that run is not the other's own way.
+    """Give a rope trace's gap the other trace's run that carries it on, where that run is not the other's own way.
 
     Where two ropes touch, a trace can jump onto another rope's marker
     whose own trace lost it, and no segment stretches (3.4.2 sees nothing).
-    Once 3.4.4 finds that marker again on both sides of the run, it shows:
-    the trace of the marker has a gap whose two sides carry it (eq. 3.1,
-    s = 2, forward from before the gap and backward from after it) to
-    within ``max_prediction_error`` of the run's first and last samples,
-    while the run's trace enters and leaves it by a jump (more than
-    ``min_jump`` off its own prediction) or a gap. The run, present over the
-    whole gap, moves to the gap (``Provenance.SWAPPED``) and its trace gets
-    a gap for 3.4.3 and 3.4.4 (dangling-ropes seed 42).
+    Once 3.4.4 finds that marker again beside the run, it shows:
+
+    - the trace of the marker has a gap whose two sides carry it (eq. 3.1,
+      s = 2, forward from before the gap and backward from after it) to
+      within ``max_prediction_error`` of the run's first and last samples,
+      while the run's trace enters and leaves it by a jump (more than
+      ``min_jump`` off its own prediction) or a gap, and the run is present
+      over the whole gap (dangling-ropes seed 42);
+    - or one side of the gap carries the trace to within
+      ``max_prediction_error`` of the run's sample next to it, the run
+      (:func:`_runs_between_jumps`) leaves its trace there by a jump or a gap
+      and starts or ends inside the gap, and it fits the gap's rope
+      (:meth:`RopeReach.within_reach`) throughout: the marker was lost
+      earlier than the run, its trace found again where the run leaves off
+      (3-rope dangling-ropes seed 7: a rope end on the next rope's end for
+      46 frames, whose trace resumes on it the next frame).
+
+    The run moves to the gap (``Provenance.SWAPPED``) and its trace gets
+    a gap for 3.4.3 and 3.4.4.
 
     Returns
     -------
@@ -1169,35 +1180,68 @@ def hand_over_bridging_runs(
     present = provenance != Provenance.MISSING
     n_frames = traces.n_frames
     columns = np.concatenate(structure.ropes) if structure.ropes else np.zeros(0, dtype=np.int64)
+    reach = RopeReach(structure, traces.n_markers, params.alpha)
+
+    def carried_to(col: int, frame: int, step: int) -> np.ndarray | None:
+        """(3,) where ``col``'s two samples on the side ``-step`` of ``frame`` carry it there; None without them."""
+        one, two = frame - step, frame - 2 * step
+        if not (0 <= two < n_frames and 0 <= one < n_frames and present[one, col] and present[two, col]):
+            return None
+        return 2.0 * positions[one, col] - positions[two, col]
 
     def enters_by_jump(col: int, frame: int, step: int) -> bool:
         """Whether ``col`` reaches its sample at ``frame`` from the side ``-step`` by a gap or a jump."""
-        one, two = frame - step, frame - 2 * step
-        if not (0 <= two < n_frames and present[one, col] and present[two, col]):
-            return True
-        return bool(np.linalg.norm(positions[frame, col] - 2.0 * positions[one, col] + positions[two, col]) > params.min_jump)
+        carried = carried_to(col, frame, step)
+        return carried is None or bool(np.linalg.norm(positions[frame, col] - carried) > params.min_jump)
 
-    n_moved = 0
-    for gap in find_gaps(present[:, columns]):
-        col, start, stop = int(columns[gap.column]), gap.start, gap.stop
-        if start < 2 or stop > n_frames - 2 or not present[[start - 2, start - 1, stop, stop + 1], col].all():
-            continue  # both sides must carry the trace into the gap
-        forward = 2.0 * positions[start - 1, col] - positions[start - 2, col]
-        backward = 2.0 * positions[stop, col] - positions[stop + 1, col]
+    def move(rows: slice, col: int, other: int) -> None:
+        codes = provenance[rows, other]
+        positions[rows, col] = positions[rows, other]
+        provenance[rows, col] = np.where(codes == Provenance.MEASURED, Provenance.SWAPPED, codes)
+        positions[rows, other], provenance[rows, other] = np.nan, Provenance.MISSING
+        present[rows, col], present[rows, other] = True, False
+
+    def bridging(col: int, start: int, stop: int) -> int:
+        """A rope trace whose run over the whole gap ``start..stop`` of ``col`` both sides carry on; -1 if none."""
+        forward, backward = carried_to(col, start, 1), carried_to(col, stop - 1, -1)
+        if forward is None or backward is None:
+            return -1
         others = columns[present[start:stop, columns].all(axis=0) & (columns != col)]
         carried = ((norms(positions[start, others] - forward) <= params.max_prediction_error)
                    & (norms(positions[stop - 1, others] - backward) <= params.max_prediction_error))
         for other in others[carried].tolist():
-            if not (enters_by_jump(other, start, 1) and enters_by_jump(other, stop - 1, -1)):
+            if enters_by_jump(other, start, 1) and enters_by_jump(other, stop - 1, -1):
+                return other
+        return -1
+
+    def carrying_on(col: int, start: int, stop: int) -> tuple[int, slice] | None:
+        """A rope trace's run inside the gap ``start..stop`` of ``col`` that one side carries on, and its frames."""
+        for side, step in ((start, 1), (stop - 1, -1)):
+            carried = carried_to(col, side, step)
+            if carried is None:
                 continue
-            rows = slice(start, stop)
-            codes = provenance[rows, other]
-            positions[rows, col] = positions[rows, other]
-            provenance[rows, col] = np.where(codes == Provenance.MEASURED, Provenance.SWAPPED, codes)
-            positions[rows, other], provenance[rows, other] = np.nan, Provenance.MISSING
-            present[rows, col], present[rows, other] = True, False
+            others = columns[present[side, columns] & (columns != col)]
+            for other in others[norms(positions[side, others] - carried) <= params.max_prediction_error].tolist():
+                frames = np.nonzero(runs[:, other] == runs[side, other])[0]
+                first, last = int(frames[0]), int(frames[-1])
+                inside = start < first if step < 0 else last < stop - 1
+                if (inside and first >= start and last < stop and enters_by_jump(other, side, step)
+                        and reach.within_reach(positions, frames, positions[frames, other])[:, col].all()):
+                    return other, slice(first, last + 1)
+        return None
+
+    n_moved = 0
+    runs = _runs_between_jumps(positions, present, params.min_jump)
+    for gap in find_gaps(present[:, columns]):
+        col, start, stop = int(columns[gap.column]), gap.start, gap.stop
+        if present[start:stop, col].any():
+            continue  # filled by an earlier move
+        other = bridging(col, start, stop)
+        found = (other, slice(start, stop)) if other >= 0 else carrying_on(col, start, stop)
+        if found is not None:
+            move(found[1], col, found[0])
+            runs = _runs_between_jumps(positions, present, params.min_jump)
             n_moved += 1
-            break
     return traces.replace(positions=positions, provenance=provenance), n_moved
 
 

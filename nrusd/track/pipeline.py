@@ -485,7 +485,9 @@ def repair_ropes(
                               "recovered_unused": added, "stretching_samples_given_up": n_stretching,
                               **switched_traces, "ropes": checks,
                               "messages": list(swap_report.messages)})
-        if stopping and not (n_stretching and rounds < params.max_rounds):
+        # a run that 3.4.4 found the other side of only now may carry a lost trace on: another round moves it
+        n_bridging_found = hand_over_bridging_runs(kept, structure, params.unused)[1] if stopping else 0
+        if stopping and not ((n_stretching or n_bridging_found) and rounds < params.max_rounds):
             break  # else another round: 3.4.4 may give the given-up locations to the traces they fit
         estimate = traces.positions
         traces = _drop_fills(traces)
