@@ -112,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
     from nrusd.cli.common import progress_bar
     from nrusd.cli.repair import report_convergence
     from nrusd.cli.track import (
-        note_single_marker_ropes,
+        note_doubtful_ropes,
         read_input_markers,
         rope_selection_from_args,
     )
@@ -130,7 +130,7 @@ def run(args: argparse.Namespace) -> int:
         reconstruction = reconstruct_ropes(frames, params, rope_selection=selection, user_ropes=user_ropes,
                                            reverse=args.reverse, progress=bar.update)
     if user_ropes is None:
-        note_single_marker_ropes("rope", reconstruction.structure)
+        note_doubtful_ropes("rope", reconstruction.structure)
     report = reconstruction.report
     summary = {key: report[key]
                for key in ("rounds", "converged", "swaps", "recovered_unused", "stretching_samples_given_up",

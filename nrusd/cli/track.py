@@ -84,18 +84,32 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_progress_arg(parser)
 
 
-def note_single_marker_ropes(tool: str, structure) -> None:
-    """One line on stderr where the prefix grouping (3.4) left ropes of a single marker among several ropes.
+# a rope whose longest rest segment is more than this many times its shortest was likely grouped across ropes
+# (dangling-ropes rig, ropes 0.12 m apart with markers 0.2 m along them: one rope of 25 markers, rests 0.2-0.8 m)
+UNEVEN_REST_RATIO = 2.5
+
+
+def note_doubtful_ropes(tool: str, structure) -> None:
+    """One line on stderr where the prefix grouping (3.4) looks wrong: ropes of a single marker among
+    several, or a rope whose rest segments differ by more than ``UNEVEN_REST_RATIO`` times.
 
     Markers farther apart along a rope than the grouping links (vertically
-    ``rope_link_distance / hang_weight``), or ropes hanging closer together
-    than ``rope_link_distance``, come out as one-marker ropes or as one rope;
-    the first shows, and the user can say what the scene is.
+    ``rope_link_distance / hang_weight``) come out as one-marker ropes;
+    ropes hanging closer together than ``rope_link_distance`` come out as
+    one rope, zigzagging between them. The user can say what the scene is.
     """
     single = sum(len(rope) == 1 for rope in structure.ropes)
+    uneven = [r for r, rest in enumerate(structure.rest_lengths) if len(rest) and rest.max() > UNEVEN_REST_RATIO * rest.min()]
     if single and structure.n_ropes > 1:
-        sys.stderr.write(f"nrusd {tool}: note: {single} of {structure.n_ropes} ropes hold a single marker; if that is "
-                         "not the scene, give --n-ropes, --rope-link-distance, --hang-weight or --ropes\n")
+        found = f"{single} of {structure.n_ropes} ropes hold a single marker"
+    elif uneven:
+        rest = structure.rest_lengths[uneven[0]]
+        found = (f"rope {uneven[0]}'s rest segments range {rest.min():.3f}-{rest.max():.3f} m, as where ropes hang "
+                 "closer together than their markers")
+    else:
+        return
+    sys.stderr.write(f"nrusd {tool}: note: {found}; if that is not the scene, give --n-ropes, "
+                     "--rope-link-distance, --hang-weight or --ropes\n")
 
 
 def read_input_markers(path: Path):
@@ -124,7 +138,7 @@ def run(args: argparse.Namespace) -> int:
     with progress_bar(args, frames.n_frames, "track") as bar:
         labeled = label_rope_scene(frames, params, rope_selection=selection, reverse=args.reverse, progress=bar.update)
     traces, structure = labeled.tracked.traces, labeled.structure
-    note_single_marker_ropes("track", structure)
+    note_doubtful_ropes("track", structure)
     if labeled.actor is not None:
         traces, structure = combined_traces(traces, labeled.actor.traces, structure)
     per_trace = structure_to_per_trace(structure, traces.n_markers)

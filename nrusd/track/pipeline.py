@@ -405,7 +405,9 @@ def repair_ropes(
     Where it would stop, the runs that still stretch a rope are given up to
     the unused data (:func:`~nrusd.repair.unused.give_up_stretching_runs`), as
     a last resort once the rules that explain a stretch have had their say,
-    and another round follows. After the last round, runs that another
+    and another round follows; so does one where a run now carries a lost
+    trace on from a side that 3.4.4 found in this round
+    (:func:`~nrusd.repair.unused.hand_over_bridging_runs`). After the last round, runs that another
     rope's lost trace may own and their own rope disowns are given up too
     (:func:`~nrusd.repair.unused.give_up_ambiguous_runs`) and the gaps filled again.
 
