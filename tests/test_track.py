@@ -228,7 +228,9 @@ def test_optimal_assignment_is_as_accurate_on_noisy_data():
 # ---------------------------------------------------------------- rope structure (3.4)
 
 
-@pytest.mark.parametrize("spacing, params", [(0.2, TrackParams()), (0.12, TrackParams(n_ropes=4))])
+# ropes as close as their markers: told their number, or by default (side by side they link into one group,
+# whose spanning tree branches where one rope joins the next, and is cut there: _split_into_chains)
+@pytest.mark.parametrize("spacing, params", [(0.2, TrackParams()), (0.12, TrackParams(n_ropes=4)), (0.12, TrackParams())])
 def test_structure_separates_ropes_hanging_as_close_as_their_markers(spacing, params):
     frames, truth, ropes = swinging_ropes(8, 3.0, n_ropes=4, n_markers=5, spacing=spacing, rope_gap=spacing)
     result = track_markers(frames)

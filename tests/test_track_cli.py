@@ -70,18 +70,30 @@ def test_track_notes_ropes_of_a_single_marker(tmp_path, run_cli):
     assert re.search(r"nrusd track: note: (\d+) of \1 ropes hold a single marker", stderr)
 
 
-def test_track_notes_a_rope_grouped_across_ropes_hanging_closer_than_their_markers(tmp_path, run_cli):
+def test_track_parts_ropes_hanging_closer_together_than_their_markers(tmp_path, run_cli):
     from nrusd.capture.rigs import make_scene
 
-    # ropes 0.12 m apart, their markers 0.2 m apart along them: side by side they link first (one
-    # rope zigzagging through all 25 markers, rest segments 0.2-0.8 m); told the count, they are five
-    frames = make_scene("dangling-ropes", seed=1, duration=2.0, rope_spacing=0.12).frames
-    source = markers_layer(tmp_path / "markers.usdc", frames)
+    # ropes 0.12 m apart, their markers 0.2 m along them: side by side they link first, into one group
+    # whose spanning tree branches; cut where it branches, the group parts into the five ropes
+    scene = make_scene("dangling-ropes", seed=1, duration=2.0, rope_spacing=0.12)
+    source = markers_layer(tmp_path / "markers.usdc", scene.frames)
     code, _, stderr = run_cli("track", source, "-o", tmp_path / "traces.usda", "-q")
-    assert code == 0, stderr
-    assert re.search(r"nrusd track: note: rope 0's rest segments range 0\.2\d\d-0\.8\d\d m", stderr)
-    code, _, stderr = run_cli("track", source, "-o", tmp_path / "five.usda", "-q", "--n-ropes", "5")
-    assert code == 0 and "note:" not in stderr and "5 rope(s) of [5, 5, 5, 5, 5] markers" in stderr
+    assert code == 0 and "note:" not in stderr and "5 rope(s) of [5, 5, 5, 5, 5] markers" in stderr, stderr
+
+
+def test_a_rope_whose_rest_segments_differ_widely_is_noted(capsys):
+    from nrusd.cli.track import UNEVEN_REST_RATIO, note_doubtful_ropes
+    from nrusd.rope.structure import RopeStructure
+
+    # ropes hung 0.08 m apart with markers 0.2 m along them stay paired: a rope down, across, up
+    ropes = (np.arange(5), np.arange(5, 15))
+    even, zigzag = np.full(4, 0.2), np.array([0.2, 0.2, 0.2, 0.2, 0.07, 0.2, 0.2, 0.2, 0.2])
+    note_doubtful_ropes("track", RopeStructure(ropes, (even, zigzag)))
+    assert re.fullmatch(r"nrusd track: note: rope 1's rest segments range 0\.070-0\.200 m, .* --n-ropes, .*\n",
+                        capsys.readouterr().err)
+    note_doubtful_ropes("track", RopeStructure(ropes, (even, np.full(9, 0.2) * (1 + np.arange(9) / 9))))
+    assert capsys.readouterr().err == ""  # within UNEVEN_REST_RATIO
+    assert UNEVEN_REST_RATIO < 0.2 / 0.07
 
 
 def test_track_separates_an_actor_by_region_and_reads_a_params_file(tmp_path, run_cli, scene):

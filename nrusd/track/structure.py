@@ -63,6 +63,53 @@ def rest_lengths_in_motion(structure: RopeStructure, positions: np.ndarray, quan
                          rest_lengths=tuple(np.split(np.maximum(rest, in_motion), np.cumsum(sizes)[:-1])))
 
 
+def _hung(rest: np.ndarray, hang_weight: float) -> np.ndarray:
+    """``rest (K, 3)`` with its vertical (Y) part scaled by ``hang_weight``."""
+    return rest * np.where(np.arange(3) == UP_AXIS, hang_weight, 1.0)
+
+
+def _spanning_tree(points: np.ndarray):
+    """The minimum spanning tree of ``points (K, 3)`` as a symmetric sparse (K, K) matrix."""
+    # coincident markers would vanish from a sparse graph; a tiny floor keeps every edge
+    tree = minimum_spanning_tree(np.maximum(squareform(pdist(points)), 1e-12))
+    return tree + tree.T
+
+
+def _branches(points: np.ndarray) -> bool:
+    """Whether the spanning tree of ``points (K, 3)`` has a marker with three or more neighbours: not one rope."""
+    return len(points) > 3 and int(np.diff(_spanning_tree(points).tocsr().indptr).max()) > 2
+
+
+def _split_into_chains(scaled: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """``labels (K,)`` with every group of ``scaled (K, 3)`` whose spanning tree branches split by single
+    linkage into groups whose trees do not, none of a single marker (a rope is a chain): of such splits,
+    the one that undoes the merges most above those it keeps (the largest ratio of the two heights); a
+    group that no split makes chains stays whole.
+
+    Ropes hanging closer together than their markers are linked side by side, and their spanning tree
+    branches where one rope joins the next (dangling-ropes rig with ropes 0.12-0.15 m apart and
+    markers 0.2 m along them: one group of 25 markers). Two ropes joined end to end are a chain too,
+    so the split is the one at the step from the links along the ropes to those across them.
+    """
+    labels = labels.copy()
+    for group in np.unique(labels):
+        members = np.nonzero(labels == group)[0]
+        if not _branches(scaled[members]):
+            continue
+        tree = linkage(scaled[members], method="single")
+        heights = np.maximum(tree[:, 2], 1e-12)  # ascending
+        best, best_step = None, 1.0
+        for count in range(2, len(members) // 2 + 1):
+            parts = fcluster(tree, count, criterion="maxclust")
+            step = heights[-(count - 1)] / heights[-count]  # the lowest merge undone over the highest kept
+            if (step > best_step and np.bincount(parts)[1:].min() >= 2
+                    and not any(_branches(scaled[members[parts == part]]) for part in np.unique(parts))):
+                best, best_step = parts, step
+        if best is not None:
+            labels[members] = np.where(best == 1, group, labels.max() + best)
+    return labels
+
+
 def order_along_rope(rest: np.ndarray, hang_weight: float = 1.0) -> np.ndarray:
     """Order of ``rest (K, 3)`` marker positions along one rope by a minimum spanning path.
 
@@ -78,10 +125,7 @@ def order_along_rope(rest: np.ndarray, hang_weight: float = 1.0) -> np.ndarray:
     """
     if len(rest) <= 2:
         return np.argsort(-rest[:, UP_AXIS], kind="stable")
-    distances = squareform(pdist(rest * np.where(np.arange(3) == UP_AXIS, hang_weight, 1.0)))
-    # coincident markers would vanish from a sparse graph; a tiny floor keeps every edge
-    tree = minimum_spanning_tree(np.maximum(distances, 1e-12))
-    tree = tree + tree.T
+    tree = _spanning_tree(_hung(rest, hang_weight))
     # the two ends of the tree's longest path: farthest from any node, then farthest from that
     end_a = int(np.argmax(shortest_path(tree, directed=False, indices=0)))
     end_b = int(np.argmax(shortest_path(tree, directed=False, indices=end_a)))
@@ -95,18 +139,20 @@ def group_ropes(rest: np.ndarray, n_ropes: int, link_distance: float, hang_weigh
     ``hang_weight`` scales the vertical (Y) part of distances: below 1, a
     marker links to the one above or below it before one beside it, as on
     ropes that hang along gravity during the prefix (3.3) -- needed when
-    ropes hang as close together as their own marker spacing.
+    ropes hang as close together as their own marker spacing. Without
+    ``n_ropes``, a group cut at ``link_distance`` whose spanning tree
+    branches is split into chains (:func:`_split_into_chains`).
     """
     if len(rest) == 1:
         return np.zeros(1, dtype=np.int64)
-    scaled = rest * np.where(np.arange(3) == UP_AXIS, hang_weight, 1.0)
+    scaled = _hung(rest, hang_weight)
     tree = linkage(scaled, method="single")
     if n_ropes:
         require(n_ropes <= len(rest), ParameterError, f"n_ropes={n_ropes} exceeds the {len(rest)} rope markers")
         labels = fcluster(tree, n_ropes, criterion="maxclust")
     else:
-        labels = fcluster(tree, link_distance, criterion="distance")
-    return labels.astype(np.int64) - 1
+        labels = _split_into_chains(scaled, fcluster(tree, link_distance, criterion="distance"))
+    return np.unique(labels, return_inverse=True)[1].astype(np.int64)
 
 
 def structure_from_rest(rest: np.ndarray, columns: np.ndarray, params) -> RopeStructure:
