@@ -230,8 +230,9 @@ def test_optimal_assignment_is_as_accurate_on_noisy_data():
 
 # ropes as close as their markers: told their number, or by default (side by side they link into one group,
 # whose spanning tree branches where one rope joins the next, and is cut there: _split_into_chains)
-@pytest.mark.parametrize("spacing, params", [(0.2, TrackParams()), (0.12, TrackParams(n_ropes=4)), (0.12, TrackParams())])
-def test_structure_separates_ropes_hanging_as_close_as_their_markers(spacing, params):
+@pytest.mark.parametrize("spacing, params, isotropic_too", [
+    (0.2, TrackParams(), False), (0.12, TrackParams(n_ropes=4), False), (0.12, TrackParams(), True)])
+def test_structure_separates_ropes_hanging_as_close_as_their_markers(spacing, params, isotropic_too):
     frames, truth, ropes = swinging_ropes(8, 3.0, n_ropes=4, n_markers=5, spacing=spacing, rope_gap=spacing)
     result = track_markers(frames)
     structure = infer_rope_structure(result.traces, result.stationary_frames, params)
@@ -240,10 +241,11 @@ def test_structure_separates_ropes_hanging_as_close_as_their_markers(spacing, pa
     assert found == sorted(tuple(r) for r in ropes)  # right ropes, ordered from the anchor
     for lengths in structure.rest_lengths:
         np.testing.assert_allclose(lengths, spacing, atol=1e-9)
-    # isotropic grouping cannot tell this grid apart
+    # isotropic grouping cannot tell this grid apart, but for the split of a branching group, which
+    # weights the vertical on its own (CHAIN_HANG_WEIGHT)
     isotropic = infer_rope_structure(result.traces, result.stationary_frames,
                                      dataclasses.replace(params, hang_weight=1.0))
-    assert sorted(tuple(marker_of[r]) for r in isotropic.ropes) != found
+    assert (sorted(tuple(marker_of[r]) for r in isotropic.ropes) == found) == isotropic_too
 
 
 @pytest.mark.parametrize("n_markers, params", [

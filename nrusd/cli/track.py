@@ -85,8 +85,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 # a rope whose longest rest segment is more than this many times its shortest was likely grouped across ropes
-# (dangling-ropes rig, ropes 0.10 m apart with markers 0.2 m along them: one rope of 25 markers, 3.0-3.2 times);
-# the rigs' and the real recordings' ropes stay within 1.38
+# (dangling-ropes rig, ropes 0.10-0.12 m apart with markers 0.2 m along them, before the grouping split branching
+# groups into chains: one rope of 25 markers, 3.0-4.0 times); the rigs' and the real recordings' ropes stay within 1.38
 UNEVEN_REST_RATIO = 2.5
 
 

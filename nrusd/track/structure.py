@@ -80,14 +80,40 @@ def _branches(points: np.ndarray) -> bool:
     return len(points) > 3 and int(np.diff(_spanning_tree(points).tocsr().indptr).max()) > 2
 
 
+# weight of the vertical part, on top of hang_weight, when a branching group is split into chains: such a group is
+# not one rope, so ropes that hang along gravity (3.3) may be preferred more strongly than the grouping itself can
+# (a U-shaped rope's bottom lies across). Dangling-ropes rig, markers 0.2 m along the ropes: ropes 0.08-0.15 m
+# apart part into their ropes with it; without it, ropes 0.10 m apart show no step (both links 0.10 m after
+# hang_weight) and ropes 0.08 m apart part into rows across them
+CHAIN_HANG_WEIGHT = 0.25
+# a split into chains must undo merges at least this many times as high as those it keeps: where the links along
+# and across the ropes are as long (ties), a split is a guess
+MIN_CHAIN_STEP = 1.1
+
+
+def _chain_split(points: np.ndarray) -> np.ndarray | None:
+    """(K,) part numbers from 1 splitting ``points (K, 3)`` by single linkage into chains, none of a single
+    marker: of such splits, the one that undoes the merges most above those it keeps (the largest ratio
+    of the two heights, at least :data:`MIN_CHAIN_STEP`); None if there is none."""
+    tree = linkage(points, method="single")
+    heights = np.maximum(tree[:, 2], 1e-12)  # ascending
+    best, best_step = None, MIN_CHAIN_STEP
+    for count in range(2, len(points) // 2 + 1):
+        parts = fcluster(tree, count, criterion="maxclust")
+        step = heights[-(count - 1)] / heights[-count]  # the lowest merge undone over the highest kept
+        if (step > best_step and np.bincount(parts)[1:].min() >= 2
+                and not any(_branches(points[parts == part]) for part in np.unique(parts))):
+            best, best_step = parts, step
+    return best
+
+
 def _split_into_chains(scaled: np.ndarray, labels: np.ndarray) -> np.ndarray:
-    """``labels (K,)`` with every group of ``scaled (K, 3)`` whose spanning tree branches split by single
-    linkage into groups whose trees do not, none of a single marker (a rope is a chain): of such splits,
-    the one that undoes the merges most above those it keeps (the largest ratio of the two heights); a
-    group that no split makes chains stays whole.
+    """``labels (K,)`` with every group of ``scaled (K, 3)`` whose spanning tree branches split into chains
+    (:func:`_chain_split`, the vertical part weighted by :data:`CHAIN_HANG_WEIGHT` more); a group that no
+    split parts stays whole.
 
     Ropes hanging closer together than their markers are linked side by side, and their spanning tree
-    branches where one rope joins the next (dangling-ropes rig with ropes 0.12-0.15 m apart and
+    branches where one rope joins the next (dangling-ropes rig with ropes 0.08-0.15 m apart and
     markers 0.2 m along them: one group of 25 markers). Two ropes joined end to end are a chain too,
     so the split is the one at the step from the links along the ropes to those across them.
     """
@@ -96,17 +122,9 @@ def _split_into_chains(scaled: np.ndarray, labels: np.ndarray) -> np.ndarray:
         members = np.nonzero(labels == group)[0]
         if not _branches(scaled[members]):
             continue
-        tree = linkage(scaled[members], method="single")
-        heights = np.maximum(tree[:, 2], 1e-12)  # ascending
-        best, best_step = None, 1.0
-        for count in range(2, len(members) // 2 + 1):
-            parts = fcluster(tree, count, criterion="maxclust")
-            step = heights[-(count - 1)] / heights[-count]  # the lowest merge undone over the highest kept
-            if (step > best_step and np.bincount(parts)[1:].min() >= 2
-                    and not any(_branches(scaled[members[parts == part]]) for part in np.unique(parts))):
-                best, best_step = parts, step
-        if best is not None:
-            labels[members] = np.where(best == 1, group, labels.max() + best)
+        parts = _chain_split(scaled[members] * np.where(np.arange(3) == UP_AXIS, CHAIN_HANG_WEIGHT, 1.0))
+        if parts is not None:
+            labels[members] = np.where(parts == 1, group, labels.max() + parts)
     return labels
 
 
