@@ -1185,7 +1185,7 @@ def hand_over_bridging_runs(
     def carried_to(col: int, frame: int, step: int) -> np.ndarray | None:
         """(3,) where ``col``'s two samples on the side ``-step`` of ``frame`` carry it there; None without them."""
         one, two = frame - step, frame - 2 * step
-        if not (0 <= two < n_frames and 0 <= one < n_frames and present[one, col] and present[two, col]):
+        if not (0 <= two < n_frames and present[one, col] and present[two, col]):
             return None
         return 2.0 * positions[one, col] - positions[two, col]
 
@@ -1224,8 +1224,8 @@ def hand_over_bridging_runs(
             for other in others[norms(positions[side, others] - carried) <= params.max_prediction_error].tolist():
                 frames = np.nonzero(runs[:, other] == runs[side, other])[0]
                 first, last = int(frames[0]), int(frames[-1])
-                inside = start < first if step < 0 else last < stop - 1
-                if (inside and first >= start and last < stop and enters_by_jump(other, side, step)
+                inside = start <= first and last < stop and (first, last) != (start, stop - 1)  # not all of it
+                if (inside and enters_by_jump(other, side, step)
                         and reach.within_reach(positions, frames, positions[frames, other])[:, col].all()):
                     return other, slice(first, last + 1)
         return None

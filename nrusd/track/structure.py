@@ -122,7 +122,7 @@ def _split_into_chains(scaled: np.ndarray, labels: np.ndarray) -> np.ndarray:
         members = np.nonzero(labels == group)[0]
         if not _branches(scaled[members]):
             continue
-        parts = _chain_split(scaled[members] * np.where(np.arange(3) == UP_AXIS, CHAIN_HANG_WEIGHT, 1.0))
+        parts = _chain_split(_hung(scaled[members], CHAIN_HANG_WEIGHT))
         if parts is not None:
             labels[members] = np.where(parts == 1, group, labels.max() + parts)
     return labels
